@@ -1,0 +1,218 @@
+"""Single-head pre-training (paper §3.3, Eq. 1): the train state, the jitted step and the resumable loop.
+
+The state is a plain dict pytree ``{params, ema_params, opt_state, step, rng, data_position}``; the step is one
+jitted function of (state, batch) that donates the old state. Randomness for step ``k`` is ``fold_in(rng, k)``, and
+the data order is a function of (seed, epoch), so a run interrupted at any point and resumed from its last
+checkpoint computes bit for bit what an uninterrupted run computes.
+
+Data parallelism: the batch is sharded over a 1-D mesh of all local devices (axis ``data``) and the state is
+replicated; XLA inserts the gradient all-reduce. On one CPU the mesh has one device and the same code runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, steps_per_epoch
+from mdiff_jax.training import checkpoint as ckpt
+from mdiff_jax.training import objective
+from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
+from mdiff_jax.training.optim import ema_update, make_optimizer
+
+CONFIG_FILE = "config.json"
+
+
+def data_mesh() -> Mesh:
+    """A 1-D mesh over every local device, axis ``data``."""
+    return Mesh(np.array(jax.local_devices()), ("data",))
+
+
+def init_state(config, tx: optax.GradientTransformation, rng: jax.Array) -> dict:
+    """A fresh train state (params and EMA identical at step 0)."""
+    from mdiff_jax.model import network
+
+    init_rng, train_rng = jax.random.split(rng)
+    params = network.init_params(config, init_rng)
+    return {
+        "params": params,
+        "ema_params": jax.tree.map(jnp.copy, params),
+        "opt_state": tx.init(params),
+        "step": jnp.zeros((), jnp.int32),
+        "rng": jax.random.key_data(train_rng),
+        "data_position": {"epoch": jnp.zeros((), jnp.int32), "index": jnp.zeros((), jnp.int32)},
+    }
+
+
+def make_train_step(config, tx: optax.GradientTransformation, schedule):
+    """Returns ``train_step(state, batch) -> (state, metrics)``, jitted with the state donated."""
+    loss_fn = objective.make_pretrain_loss(config)
+    ema_decay = float(config.train.ema_decay)
+
+    def train_step(state, batch):
+        rng = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"])
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], batch, rng, True)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        params = optax.apply_updates(state["params"], updates)
+        new_state = dict(
+            state,
+            params=params,
+            ema_params=ema_update(state["ema_params"], params, ema_decay),
+            opt_state=opt_state,
+            step=state["step"] + 1,
+        )
+        metrics = dict(aux, loss=loss, grad_norm=optax.global_norm(grads), lr=schedule(state["step"]))
+        return new_state, metrics
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+@dataclasses.dataclass
+class RunData:
+    train: SceneDataset
+    eval: SceneDataset
+
+
+def prepare_data(config, workdir: Path) -> RunData:
+    """The training and held-out scene sets; synthetic scenes are generated into the workdir when no dir is given."""
+    data = config.data
+    if data.dir:
+        train = SceneDataset(data.dir, data, skip_bad=data.skip_bad)
+        if data.eval_dir:
+            held_out = SceneDataset(data.eval_dir, data, skip_bad=data.skip_bad)
+        else:
+            if len(train) <= data.num_eval:
+                raise ValueError(f"{data.dir}: {len(train)} scenes, not more than data.num_eval={data.num_eval}")
+            held_out = SceneDataset(train.files[-data.num_eval:], data, skip_bad=data.skip_bad)
+            train = SceneDataset(train.files[:-data.num_eval], data, skip_bad=data.skip_bad)
+        return RunData(train, held_out)
+    from mdiff_jax.data import synthetic
+
+    train_dir, eval_dir = workdir / "data" / "train", workdir / "data" / "eval"
+    for out, num, seed in ((train_dir, data.num_synthetic, config.seed), (eval_dir, data.num_eval, config.seed + 1)):
+        if not (out / "summary.json").exists():
+            logging.info("generating %d synthetic scenes into %s", num, out)
+            synthetic.write_dataset(out, num, seed=seed, data_config=data)
+    return RunData(SceneDataset(train_dir, data), SceneDataset(eval_dir, data))
+
+
+def _check_workdir(config, workdir: Path, resuming: bool) -> None:
+    """Refuses to write into a workdir that holds anything but a run of this config."""
+    saved = workdir / CONFIG_FILE
+    if resuming and saved.exists():
+        before = json.loads(saved.read_text())
+        now = json.loads(config.to_json())
+        for block in ("model", "data", "diffusion"):
+            if before.get(block) != now.get(block):
+                diff = sorted(k for k in set(before.get(block, {})) | set(now.get(block, {}))
+                              if before.get(block, {}).get(k) != now.get(block, {}).get(k))
+                raise ValueError(f"{saved}: the run in this workdir has a different {block} config "
+                                 f"({', '.join(f'{block}.{k}' for k in diff)}); use a new --workdir")
+        return
+    if not resuming:
+        ours = {CONFIG_FILE, "data", "checkpoints"}
+        foreign = sorted(p.name for p in workdir.iterdir() if p.name not in ours) if workdir.exists() else []
+        if foreign:
+            raise FileExistsError(f"{workdir} already holds {', '.join(foreign)} but no checkpoint to resume: "
+                                  "refusing to overwrite; choose another --workdir")
+
+
+def to_host(tree):
+    """A host copy of a pytree (a real copy: on CPU a donated device buffer may be reused under a view)."""
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
+
+
+def train_and_evaluate(config, workdir) -> dict:
+    """Pre-trains one head, resuming from ``<workdir>/checkpoints`` if present; returns ``summary.json``'s dict."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    checkpointer = ckpt.Checkpointer(workdir, config.train.keep_checkpoints, config.train.async_checkpoints)
+    resuming = checkpointer.latest_step() is not None
+    _check_workdir(config, workdir, resuming)
+    (workdir / CONFIG_FILE).write_text(config.to_json(indent=2) + "\n")
+
+    run_data = prepare_data(config, workdir)
+    mesh = data_mesh()
+    global_batch = config.train.batch_size
+    if global_batch % mesh.size:
+        raise ValueError(f"train.batch_size={global_batch} is not divisible by the {mesh.size} devices")
+    per_epoch = steps_per_epoch(len(run_data.train), global_batch)
+    if per_epoch == 0:
+        raise ValueError(f"train.batch_size={global_batch} exceeds the {len(run_data.train)} training scenes")
+    tx, schedule = make_optimizer(config.train, per_epoch)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    batch_sharding = NamedSharding(mesh, PartitionSpec("data"))
+
+    state = jax.device_put(init_state(config, tx, jax.random.key(config.seed)), replicated)
+    metrics_log = MetricsLog(workdir)
+    if resuming:
+        restored = checkpointer.restore(jax.tree.map(np.asarray, state))
+        if restored is None:
+            raise RuntimeError(f"{checkpointer.directory}: no checkpoint could be restored")
+        state, step = restored
+        state = jax.device_put(state, replicated)
+        metrics_log.truncate_after(step)
+        logging.info("resumed from %s at step %d", checkpointer.directory / str(step), step)
+    start_step = int(state["step"])
+    position = DataPosition(int(state["data_position"]["epoch"]), int(state["data_position"]["index"]))
+
+    train_step = make_train_step(config, tx, schedule)
+    num_steps = config.train.num_steps
+    progress = Progress(num_steps, start_step, global_batch)
+    t_start, t_window, examples_window = time.perf_counter(), time.perf_counter(), 0
+    last_metrics: dict[str, float] = {}
+    with BatchIterator(run_data.train, global_batch, seed=config.seed, start=position,
+                       prefetch=config.data.prefetch, num_workers=config.data.num_workers,
+                       to_device=lambda b: jax.device_put(b, batch_sharding)) as batches:
+        for step in range(start_step, num_steps):
+            batch, position = next(batches)
+            state, metrics = train_step(state, batch)
+            state["data_position"] = {"epoch": jnp.int32(position.epoch), "index": jnp.int32(position.index)}
+            examples_window += global_batch
+            done = step + 1
+            if done % config.train.log_every == 0 or done == num_steps:
+                metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                now = time.perf_counter()
+                metrics["examples_per_sec"] = examples_window / max(now - t_window, 1e-9)
+                t_window, examples_window = now, 0
+                metrics_log.write({"step": done, **metrics})
+                last_metrics = metrics
+                logging.info(progress.line(done, loss=metrics["loss"], ego=metrics["ego_loss"],
+                                           nbr=metrics["neighbor_loss"]))
+            if done % config.train.checkpoint_every == 0 or done == num_steps:
+                checkpointer.save(done, to_host(state))
+    checkpointer.wait()
+    wall = time.perf_counter() - t_start
+
+    from mdiff_jax.eval import open_loop
+
+    ade = open_loop.ego_ade(config, state["ema_params"], run_data.eval)
+    summary = {
+        "final_loss": last_metrics.get("loss", float("nan")) if last_metrics else _last_logged(metrics_log, "loss"),
+        "steps": int(state["step"]),
+        "wall_s": wall,
+        "examples_per_sec": (int(state["step"]) - start_step) * global_batch / max(wall, 1e-9),
+        "ade_model": ade["model"],
+        "ade_constant_velocity": ade["constant_velocity"],
+        "params_sha256": ckpt.tree_sha256(state["ema_params"], state["params"]),
+        "num_devices": mesh.size,
+        "resumed_from_step": start_step if resuming else None,
+    }
+    write_json_atomic(workdir / "summary.json", summary)
+    checkpointer.close()
+    return summary
+
+
+def _last_logged(metrics_log: MetricsLog, key: str) -> Any:
+    records = metrics_log.read()
+    return records[-1].get(key, float("nan")) if records else float("nan")

@@ -1,0 +1,48 @@
+"""Shared test fixtures: small configs, random valid scenes, and the path to ../shared."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mdiff_jax.config import data_config
+from mdiff_jax.data.scene import scene_spec
+
+SHARED = Path(os.environ.get("MDIFF_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+
+
+def requires_shared(*parts: str) -> Path:
+    """The path under ../shared, or skips the test with a message saying what is missing."""
+    path = SHARED.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} is absent: this test needs the shared fixtures beside the checkout (../shared)")
+    return path
+
+
+def small_data_config():
+    """A data layout far smaller than nuPlan's, so tests run fast and show that every size comes from the config."""
+    c = data_config()
+    c.agent_num, c.time_len, c.static_objects_num = 4, 6, 2
+    c.lane_num, c.lane_len, c.route_num, c.route_len = 5, 4, 3, 4
+    c.future_len, c.predicted_neighbor_num = 8, 2
+    return c
+
+
+def random_scene(rng: np.random.Generator, cfg) -> dict[str, np.ndarray]:
+    """A scene with random values of the right shapes and dtypes (not physically meaningful)."""
+    scene = {}
+    for key, spec in scene_spec(cfg).items():
+        if spec.dtype == np.bool_:
+            scene[key] = rng.random(spec.shape) < 0.5
+        else:
+            scene[key] = rng.normal(size=spec.shape).astype(np.float32)
+    scene["ego_current_state"][:4] = (0.0, 0.0, 1.0, 0.0)
+    return scene
+
+
+@pytest.fixture
+def small_cfg():
+    return small_data_config()
