@@ -112,3 +112,12 @@ def test_list_file_and_errors(tmp_path, small_cfg):
         list_scene_files(tmp_path / "empty")
     with pytest.raises(ValueError, match="batch_size 5 exceeds the 3 scenes"):
         BatchIterator(SceneDataset(data, small_cfg), batch_size=5)
+
+
+def test_resume_exactly_at_an_epoch_end(tmp_path, small_cfg):
+    ds = SceneDataset(_make_dir(tmp_path, small_cfg, 4), small_cfg)
+    with BatchIterator(ds, batch_size=2, seed=1) as it:
+        full = _take(it, 4)
+    assert full[1][1] == DataPosition(0, 4)
+    with BatchIterator(ds, batch_size=2, seed=1, start=full[1][1]) as it:
+        assert [_ids(b) for b, _ in _take(it, 2)] == [_ids(b) for b, _ in full[2:]]

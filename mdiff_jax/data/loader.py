@@ -142,7 +142,7 @@ class BatchIterator:
         epoch, index = self._position.epoch, self._position.index
         while self.num_epochs is None or epoch < self.num_epochs:
             order = self.dataset.epoch_order(self.seed, epoch, self.shuffle)
-            yielded = 0
+            yielded, started_at = 0, index
             while True:
                 scenes = []
                 while len(scenes) < self.batch_size and index < len(order):
@@ -156,7 +156,7 @@ class BatchIterator:
             if self.dataset.skipped:
                 logging.warning("epoch %d: %d bad scene files skipped: %s", epoch, len(self.dataset.skipped),
                                 ", ".join(sorted(self.dataset.skipped)))
-            if yielded == 0:
+            if yielded == 0 and started_at == 0:
                 raise SceneFileError(self.dataset.files[0].parent,
                                      f"fewer readable scene files than one batch of {self.batch_size}")
             epoch, index = epoch + 1, 0

@@ -11,6 +11,11 @@ from typing import Any
 
 
 def _jsonable(value: Any) -> Any:
+    """Numpy/JAX scalars become Python numbers; NaN and Inf become strings (JSON has no literal for them)."""
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
     if hasattr(value, "item") and getattr(value, "size", 2) == 1:
         value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
@@ -22,7 +27,7 @@ def write_json_atomic(path, obj: Any) -> None:
     """Writes JSON to ``path`` via a temporary file and a rename, so readers never see half a file."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=_jsonable) + "\n")
+    tmp.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=True) + "\n")
     os.replace(tmp, path)
 
 
@@ -52,7 +57,7 @@ class MetricsLog:
 
     def write(self, record: dict) -> None:
         with self.path.open("a") as f:
-            f.write(json.dumps({k: _jsonable(v) for k, v in record.items()}) + "\n")
+            f.write(json.dumps(_jsonable(record)) + "\n")
 
     def read(self) -> list[dict]:
         if not self.path.exists():

@@ -1,0 +1,111 @@
+"""Planning: scene -> encoder (once) -> DPM-Solver++ over the DiT with a strategy head -> trajectories in metres.
+
+Paper Appendix Algorithm 1 (deterministic trajectory sampling): x_T = [current states, temperature * N(0, I)], ten
+DPM-Solver++ 2M steps plus denoise-to-zero with the current state held fixed, inverse normalisation, index 0 dropped.
+
+The strategy id is a traced integer, so one compiled ``plan`` serves every head: switching strategies at run time
+costs neither a recompilation nor a reload. ``plan_all_strategies`` encodes once and runs the K solvers as one
+batch of K x B trajectories through the shared trunk, each slice finished by its own head.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+
+from mdiff_jax.data.normalization import denormalize_state, normalize_observation
+from mdiff_jax.data.scene import INPUT_KEYS
+from mdiff_jax.diffusion import dpm_solver
+from mdiff_jax.diffusion.sde import VPSDE
+from mdiff_jax.model import network
+
+
+def normalized_inputs(scene: Mapping) -> dict:
+    """The model's inputs from a raw scene (metres, ego frame), normalised as the reference's ObservationNormalizer."""
+    return normalize_observation({k: jnp.asarray(scene[k]) for k in INPUT_KEYS if k in scene})
+
+
+def _solve(config, denoise_fn, current_states, rng):
+    """Initial noise, the solver, and the inverse normalisation: [B, P, F, 4] metres (x, y, cos h, sin h)."""
+    x_T = dpm_solver.initial_noise(rng, current_states, config.data.future_len, config.diffusion.temperature)
+    x0 = dpm_solver.sample(denoise_fn, x_T, current_states, VPSDE.from_config(config.diffusion),
+                           num_steps=config.diffusion.num_steps, t_0=config.diffusion.t_eps)
+    return denormalize_state(x0)[:, :, 1:]
+
+
+def plan(params, scene: Mapping, strategy_id, rng: jax.Array, *, config) -> jax.Array:
+    """Plans with one strategy head.
+
+    Args:
+      params: the model parameters (``network.init_params`` layout).
+      scene: raw scene inputs with a batch axis (``scene.INPUT_KEYS``; futures are ignored).
+      strategy_id: int32 scalar (traced) or [B]: the index into ``config.model.strategies``.
+      rng: key for the initial noise.
+      config: the base config (static: bind it with functools.partial before jax.jit, as :class:`Planner` does).
+
+    Returns:
+      [B, P, future_len, 4] (x, y, cos h, sin h) in metres: agent 0 is the ego plan, 1.. the neighbour predictions.
+    """
+    enc = network.encode(params, config, normalized_inputs(scene))
+    cond = network.precompute_condition(params, config, enc)
+    return _solve(config, network.make_denoise_fn(params, config, cond, strategy_id), enc.current_states, rng)
+
+
+def _tile(tree, k: int):
+    return jax.tree.map(lambda a: jnp.concatenate([a] * k, axis=0), tree)
+
+
+def plan_all_strategies(params, scene: Mapping, rng: jax.Array, *, config) -> jax.Array:
+    """Plans with every strategy head from one encoding and one shared initial noise.
+
+    Returns:
+      [K, B, P, future_len, 4] in strategy-id order.
+    """
+    enc = network.encode(params, config, normalized_inputs(scene))
+    cond = network.precompute_condition(params, config, enc)
+    heads = [params["decoder"]["heads"][name] for name in network.strategy_names(config)]
+    k, batch = len(heads), enc.current_states.shape[0]
+    cond_k = _tile(cond, k)
+
+    def denoise_fn(x_t, t):
+        trunk = network.trunk_forward(params, config, cond_k, x_t, t)
+        outputs = []
+        for i, head in enumerate(heads):
+            piece = jax.tree.map(lambda a: a[i * batch:(i + 1) * batch], trunk)
+            outputs.append(network.apply_head(head, piece))
+        return jnp.concatenate(outputs, axis=0)
+
+    x_T = dpm_solver.initial_noise(rng, enc.current_states, config.data.future_len, config.diffusion.temperature)
+    x0 = dpm_solver.sample(denoise_fn, _tile(x_T, k), _tile(enc.current_states, k),
+                           VPSDE.from_config(config.diffusion), num_steps=config.diffusion.num_steps,
+                           t_0=config.diffusion.t_eps)
+    out = denormalize_state(x0)[:, :, 1:]
+    return out.reshape((k, batch) + out.shape[1:])
+
+
+def ego_poses(trajectories: jax.Array) -> jax.Array:
+    """(x, y, heading) of agent 0 from [..., P, F, 4] (x, y, cos, sin) trajectories: [..., F, 3]."""
+    ego = trajectories[..., 0, :, :]
+    return jnp.concatenate([ego[..., :2], jnp.arctan2(ego[..., 3], ego[..., 2])[..., None]], axis=-1)
+
+
+class Planner:
+    """Jitted ``plan`` and ``plan_all_strategies`` bound to one config.
+
+    Example::
+
+        planner = Planner(config)
+        trajectories = planner.plan(params, scene, strategy_id=jnp.int32(1), rng=jax.random.key(0))
+    """
+
+    def __init__(self, config):
+        self.config = config
+        self.plan = jax.jit(functools.partial(plan, config=config))
+        self.plan_all_strategies = jax.jit(functools.partial(plan_all_strategies, config=config))
+
+    def strategy_id(self, name: str) -> jnp.ndarray:
+        """The int32 id of a strategy name; an unknown name raises naming the known ones."""
+        return jnp.int32(network.strategy_index(self.config, name))

@@ -1,0 +1,122 @@
+"""Checkpoints (fallback on a damaged latest), metrics log truncation on resume, the lr schedule, EMA, hashing."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from mdiff_jax.training import checkpoint as ckpt
+from mdiff_jax.training.metrics import MetricsLog, Progress, format_duration, write_json_atomic
+from mdiff_jax.training.optim import ema_update, warmup_then_constant
+
+
+def _state(value: float):
+    params = {"w": jnp.full((3, 2), value, jnp.float32), "b": jnp.zeros((2,), jnp.float32)}
+    tx = optax.adam(1e-3)
+    return {"params": params, "opt_state": tx.init(params), "step": jnp.int32(value)}
+
+
+def test_save_restore_round_trip_keeps_optax_structure(tmp_path):
+    saver = ckpt.Checkpointer(tmp_path, max_to_keep=2, async_save=False)
+    saver.save(5, _state(5.0))
+    state, step = saver.restore(_state(0.0))
+    assert step == 5
+    np.testing.assert_array_equal(state["params"]["w"], np.full((3, 2), 5.0))
+    assert type(state["opt_state"][0]).__name__ == "ScaleByAdamState"
+    saver.close()
+
+
+def test_keeps_last_k(tmp_path):
+    saver = ckpt.Checkpointer(tmp_path, max_to_keep=2, async_save=False)
+    for step in (1, 2, 3):
+        saver.save(step, _state(float(step)))
+    assert saver.all_steps() == [2, 3]
+    saver.close()
+
+
+def test_corrupt_latest_falls_back_with_warning_naming_it(tmp_path, caplog):
+    saver = ckpt.Checkpointer(tmp_path, max_to_keep=3, async_save=False)
+    saver.save(1, _state(1.0))
+    saver.save(2, _state(2.0))
+    saver.close()
+    latest = tmp_path / "checkpoints" / "2"
+    for f in latest.rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
+            f.write_bytes(b"\x00garbage" * 3)
+    saver = ckpt.Checkpointer(tmp_path, max_to_keep=3, async_save=False)
+    state, step = saver.restore(_state(0.0))
+    assert step == 1
+    np.testing.assert_array_equal(state["params"]["w"], np.full((3, 2), 1.0))
+    assert str(latest) in caplog.text and "falling back" in caplog.text
+    saver.close()
+
+
+def test_missing_latest_item_falls_back(tmp_path, caplog):
+    saver = ckpt.Checkpointer(tmp_path, max_to_keep=3, async_save=False)
+    saver.save(1, _state(1.0))
+    saver.save(2, _state(2.0))
+    saver.close()
+    shutil.rmtree(tmp_path / "checkpoints" / "2" / ckpt.STATE_ITEM)
+    saver = ckpt.Checkpointer(tmp_path, async_save=False)
+    _, step = saver.restore(_state(0.0))
+    assert step == 1 and "checkpoints/2" in caplog.text
+    saver.close()
+
+
+def test_no_checkpoint_returns_none(tmp_path):
+    saver = ckpt.Checkpointer(tmp_path, async_save=False)
+    assert saver.restore(_state(0.0)) is None and saver.latest_step() is None
+    saver.close()
+
+
+def test_tree_sha256_sees_every_byte_and_ignores_dict_order():
+    a = {"x": np.arange(4, dtype=np.float32), "y": {"z": np.ones(2, np.float32)}}
+    b = {"y": {"z": np.ones(2, np.float32)}, "x": np.arange(4, dtype=np.float32)}
+    assert ckpt.tree_sha256(a) == ckpt.tree_sha256(b)
+    c = {"x": np.arange(4, dtype=np.float32), "y": {"z": np.array([1.0, np.nextafter(np.float32(1), np.float32(2))], np.float32)}}
+    assert ckpt.tree_sha256(a) != ckpt.tree_sha256(c)
+    assert ckpt.tree_sha256(a, a) != ckpt.tree_sha256(a)
+
+
+def test_metrics_truncate_after_drops_lines_past_the_checkpoint(tmp_path):
+    log = MetricsLog(tmp_path)
+    for step in (10, 20, 30):
+        log.write({"step": step, "loss": np.float32(step / 10)})
+    with log.path.open("a") as f:
+        f.write('{"step": 40, "lo')  # a line cut by a kill
+    log.truncate_after(20)
+    assert [r["step"] for r in log.read()] == [10, 20]
+    assert log.read()[0]["loss"] == pytest.approx(1.0)
+
+
+def test_write_json_atomic_and_nonfinite(tmp_path):
+    write_json_atomic(tmp_path / "s.json", {"a": np.float32(1.5), "b": float("nan")})
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert data == {"a": 1.5, "b": "nan"}
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_reference_warmup_schedule_is_per_epoch():
+    schedule = warmup_then_constant(5e-4, steps_per_epoch=10, warmup_epochs=5)
+    factors = [float(schedule(epoch * 10 + 3)) / 5e-4 for epoch in range(7)]
+    np.testing.assert_allclose(factors, [0.1, 0.325, 0.55, 0.775, 1.0, 1.0, 1.0], rtol=1e-6)
+    assert float(schedule(0)) == float(schedule(9))
+
+
+def test_ema_update():
+    ema = ema_update({"w": jnp.zeros(2)}, {"w": jnp.ones(2)}, 0.999)
+    np.testing.assert_allclose(ema["w"], [0.001, 0.001], rtol=1e-5)
+
+
+def test_progress_line_shows_rate_and_eta():
+    progress = Progress(total_steps=100, examples_per_step=8)
+    progress.line(1, loss=1.0)
+    text = progress.line(11, loss=0.5)
+    assert text.startswith("step 11/100 (11%) loss 0.5") and "ex/s" in text and "ETA" in text
+    assert format_duration(3725) == "1h02m05s" and format_duration(65) == "1m05s"
