@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
-import numpy as np
-import pytest
+# A persistent XLA compilation cache shared by the test process and the experiment programs it starts: the same
+# tiny programs compile once per machine instead of once per test. Set before jax is first imported.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "mdiff_jax_test_xla_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-from mdiff_jax.config import data_config
-from mdiff_jax.data.scene import scene_spec
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from mdiff_jax.config import data_config  # noqa: E402
+from mdiff_jax.data.scene import scene_spec  # noqa: E402
 
 SHARED = Path(os.environ.get("MDIFF_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 

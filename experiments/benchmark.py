@@ -1,0 +1,128 @@
+r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
+
+    python -m experiments.benchmark --what=plan --config=experiments/configs/paper.py
+    python -m experiments.benchmark --what=train --config=experiments/configs/paper.py
+
+``plan``: batch 1, every input slot valid, 10 solver steps: ``plan_ms`` (one strategy), ``plan_all_heads_ms`` (all
+K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. the head), ``compile_s`` (first
+``plan`` call). ``train``: ``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, and
+``examples_per_sec``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags
+from ml_collections import config_flags
+
+from mdiff_jax.config import DEFAULT_STRATEGIES
+from mdiff_jax.data.scene import scene_spec
+from mdiff_jax.model import network
+from mdiff_jax.planner import normalized_inputs, plan, plan_all_strategies
+
+_CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
+_WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train"], "what to time")
+_REPEATS = flags.DEFINE_integer("repeats", 30, "timed calls (the median is reported)")
+_BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32)")
+
+
+def dense_scene(config, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A raw scene with every agent, static object, lane and route slot valid (the worst case for a masked model)."""
+    rng = np.random.default_rng(seed)
+    scene = {}
+    for key, spec in scene_spec(config.data).items():
+        shape = (batch,) + spec.shape
+        scene[key] = np.ones(shape, bool) if spec.dtype == np.bool_ else rng.uniform(0.5, 20.0, shape).astype(
+            np.float32)
+    scene["ego_current_state"][:, :4] = (0.0, 0.0, 1.0, 0.0)
+    return scene
+
+
+def median_ms(fn, repeats: int) -> float:
+    """Median wall time of ``fn()`` (which must block until its result is ready), after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1000.0 * float(np.median(times))
+
+
+def benchmark_plan(config, repeats: int, batch: int = 1) -> dict:
+    if len(config.model.strategies) == 1:
+        config = config.copy_and_resolve_references()
+        config.model.strategies = DEFAULT_STRATEGIES
+    params = network.init_params(config, jax.random.key(0))
+    params = jax.tree.map(lambda p: p + 0.01 * jnp.sin(jnp.arange(p.size, dtype=p.dtype).reshape(p.shape)), params)
+    scene = {k: jnp.asarray(v) for k, v in dense_scene(config, batch).items()}
+    rng = jax.random.key(1)
+
+    plan_fn = jax.jit(functools.partial(plan, config=config))
+    start = time.perf_counter()
+    jax.block_until_ready(plan_fn(params, scene, jnp.int32(0), rng))
+    compile_s = time.perf_counter() - start
+    ids = iter(range(10**9))
+    plan_ms = median_ms(lambda: jax.block_until_ready(
+        plan_fn(params, scene, jnp.int32(next(ids) % len(config.model.strategies)), rng)), repeats)
+
+    all_fn = jax.jit(functools.partial(plan_all_strategies, config=config))
+    plan_all_ms = median_ms(lambda: jax.block_until_ready(all_fn(params, scene, rng)), repeats)
+
+    encode_fn = jax.jit(lambda p, s: network.precompute_condition(p, config, network.encode(p, config,
+                                                                                            normalized_inputs(s))))
+    encoder_ms = median_ms(lambda: jax.block_until_ready(encode_fn(params, scene)), repeats)
+    cond = encode_fn(params, scene)
+    x_t = jnp.zeros(cond.current_states.shape[:2] + (config.data.future_len + 1, 4), jnp.float32)
+    denoise_fn = jax.jit(lambda p, c, x, t: network.denoise(p, config, c, x, t, jnp.int32(0)))
+    t = jnp.full((batch,), 0.5, jnp.float32)
+    denoiser_ms = median_ms(lambda: jax.block_until_ready(denoise_fn(params, cond, x_t, t)), repeats)
+    return {"what": "plan", "batch": batch, "num_strategies": len(config.model.strategies), "plan_ms": plan_ms,
+            "plan_all_heads_ms": plan_all_ms, "encoder_ms": encoder_ms, "denoiser_ms": denoiser_ms,
+            "compile_s": compile_s, "num_solver_steps": int(config.diffusion.num_steps)}
+
+
+def benchmark_train(config, repeats: int, batch: int = 32) -> dict:
+    from mdiff_jax.training.optim import make_optimizer
+    from mdiff_jax.training.pretrain import init_state, make_train_step
+
+    config = config.copy_and_resolve_references()
+    config.train.dropout = True
+    tx, schedule = make_optimizer(config.train, steps_per_epoch=1000)
+    state = init_state(config, tx, jax.random.key(0))
+    scene = {k: jnp.asarray(v) for k, v in dense_scene(config, batch).items()}
+    step = make_train_step(config, tx, schedule)
+    start = time.perf_counter()
+    state, metrics = step(state, scene)
+    jax.block_until_ready(metrics)
+    compile_s = time.perf_counter() - start
+    holder = {"state": state}
+
+    def one_step():
+        holder["state"], m = step(holder["state"], scene)
+        jax.block_until_ready(m)
+
+    step_ms = median_ms(one_step, repeats)
+    return {"what": "train", "batch": batch, "train_step_ms": step_ms, "examples_per_sec": batch / step_ms * 1000.0,
+            "compile_s": compile_s, "augment": bool(config.train.augment), "dropout": True}
+
+
+def main(argv):
+    del argv
+    config = _CONFIG.value
+    if _WHAT.value == "plan":
+        result = benchmark_plan(config, _REPEATS.value, _BATCH.value or 1)
+    else:
+        result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
+    result["device"] = jax.devices()[0].device_kind
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    app.run(main)

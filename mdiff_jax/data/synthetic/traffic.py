@@ -1,0 +1,1056 @@
+"""Traffic for synthetic scenes: who is on the road, and a batched microscopic simulation of how they move.
+
+**Road users** (the ego, other vehicles, cyclists) move along routes of sections (``roads.RouteStep``) with their
+rear axle (so a long vehicle's tail tracks inside a turn, as it should). Their state is a route coordinate p (metres
+of station travelled since the route's start), a speed v = dp/dt, an acceleration and a lane: a slot of the current
+section, or a lane change in progress (a quintic blend of the lateral offset over a station interval). Longitudinal
+control is the Intelligent Driver Model (IDM) against the nearest of
+
+- the leader: the nearest road user ahead whose section lies on the follower's route and who overlaps its lane
+  laterally (with p mapped onto the follower's route through the shared section stations); a lane changer occupies
+  both lanes from the start of its change;
+- the stop line of a signalised connector while its light is red, yellow (if the driver chose to stop: comfortable
+  for its style, or unable to clear before red), or while a vehicle from another approach still occupies a crossing
+  connector (vehicles never enter a blocked box);
+- an occupied crosswalk (a pedestrian has started crossing);
+- the end of a lane that the driver must leave (a lane drop, an acceleration lane, the wrong lane for its turn);
+- a driver claiming its lane before a forced lane change, if yielding to it is comfortable (zipper merging);
+
+with the desired speed from the driver's style, the posted limit and a curvature limit, each anticipated with a
+comfortable deceleration; fixed obstacles are never braked for harder than the constant deceleration that stops in
+time. The IDM command passes through a first-order lag and a jerk limit (both style parameters, relaxed when braking
+must be firm). Lane changes are mandatory (lane ends, turn lanes), scripted (an intent drawn with the scene) or for
+overtaking a slow leader, and start only when MOBIL's safety criterion holds for the changer and its new follower.
+The full pairwise search runs at 5 Hz; in between, drivers re-measure the gap to the leader they have.
+
+**Pedestrians** walk their own walkway sections; one that reaches a crosswalk waits at the kerb until every
+approaching vehicle is either past it or can still stop comfortably, then crosses while vehicles wait.
+
+**Parked vehicles and static objects** stand still beside the lanes (or inside a closed lane) and take no part.
+
+Every scene's randomness is drawn up front from its own generator, so the batched simulation (numpy over scenes and
+agents, a Python loop over 0.1 s steps) gives each scene the same result whatever batch it runs in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import numpy as np
+
+from mdiff_jax.data.synthetic import drivers, geometry, roads
+from mdiff_jax.data.synthetic.clock import DT, LOG_FUTURE_STEPS, LOG_PAST_STEPS, SIM_DURATION, WARMUP_STEPS
+from mdiff_jax.data.synthetic.roads import Light, SectionKind
+
+
+ROAD_USER_CAPACITY = 32  # simulated vehicles + cyclists per scene, the ego included (row 0)
+INFLOW_RESERVE = 8  # of which kept for vehicles entering at the world's edges during the simulation
+PEDESTRIAN_CAPACITY = 10
+PARKED_CAPACITY = 6
+STATIC_OBJECT_CAPACITY = 8
+ROUTE_STEPS = 4  # sections per route at most
+STOP_LINES = 2  # signalised stop lines per route at most
+CAP_SPACING = 2.0  # m between samples of a road user's desired-speed profile (interpolated linearly)
+
+EMERGENCY_DECEL = 7.0  # m/s^2, the hardest braking any driver applies
+FIRM_JERK = 10.0  # m/s^3, how fast braking builds up when the IDM asks for more than comfortable ...
+EMERGENCY_JERK = 25.0  # ... and when it asks for 2 m/s^2 more than that
+LATERAL_MARGIN = 0.25  # m of extra lateral clearance for counting another road user as being in one's lane
+MIN_LANE_CHANGE_LENGTH = 20.0  # m of station: lane changes are never sharper than ~17 degrees ...
+MIN_FORCED_LANE_CHANGE_LENGTH = 8.0  # ... except when a lane ends or the route needs another lane (>= 1.5 lengths)
+MIN_LANE_CHANGE_TIME = 1.5  # s: a change shorter than this at the current speed waits (the driver slows first)
+ANNOUNCE_DISTANCE = 30.0  # m before a forced lane change's deadline from which the driver claims the next lane
+MIN_OVERTAKE_SPEED = 4.0  # m/s: below this, drivers only change lanes when they must
+BOX_LOOKAHEAD = 25.0  # m: vehicles closer than this to their stop line check that the box is clear
+DILEMMA_DECEL = 6.0  # m/s^2: a driver who cannot clear a yellow before red stops if this suffices
+CROSSWALK_STOP_DECEL = 3.0  # m/s^2 a pedestrian assumes vehicles can brake with
+
+# The ego vehicle (nuPlan's Chrysler Pacifica): its reference point is the rear axle.
+EGO_WIDTH = 2.297
+EGO_LENGTH = 5.176
+EGO_REAR_AXLE_TO_CENTER = 1.461
+EGO_WHEELBASE = 3.089
+EGO_FRONT = EGO_LENGTH / 2 + EGO_REAR_AXLE_TO_CENTER  # rear axle -> front bumper
+EGO_REAR = EGO_LENGTH / 2 - EGO_REAR_AXLE_TO_CENTER  # rear axle -> rear bumper
+
+PEDESTRIAN_ACCEL, PEDESTRIAN_DECEL = 1.0, 1.5
+
+
+class AgentType(enum.IntEnum):
+    """``sim_agent_type`` values; the first three are the neighbour one-hot order."""
+
+    VEHICLE = 0
+    PEDESTRIAN = 1
+    BICYCLE = 2
+    STATIC = 3
+
+
+LONG_VEHICLE = 7.0  # m: trucks and buses longer than this only go straight through intersections
+# Rear bumper -> rear axle as a share of the length (road users follow their route with the rear axle).
+REAR_OVERHANG = {AgentType.VEHICLE: 0.22, AgentType.BICYCLE: 0.3}
+
+
+class StaticType(enum.IntEnum):
+    """``sim_agent_static_type`` values, the ``static_objects`` one-hot order."""
+
+    CZONE_SIGN = 0
+    BARRIER = 1
+    TRAFFIC_CONE = 2
+    GENERIC = 3
+
+
+STATIC_SIZES = {  # (width, length) ranges
+    StaticType.CZONE_SIGN: ((0.4, 0.6), (0.4, 0.6)),
+    StaticType.BARRIER: ((0.4, 0.7), (1.5, 2.5)),
+    StaticType.TRAFFIC_CONE: ((0.3, 0.45), (0.3, 0.45)),
+    StaticType.GENERIC: ((0.4, 1.2), (0.4, 1.5)),
+}
+
+
+class Density(enum.IntEnum):
+    """``meta_traffic_density`` values."""
+
+    LIGHT = 0
+    MEDIUM = 1
+    HEAVY = 2
+
+
+DENSITY_PROBABILITIES = np.array([0.3, 0.45, 0.25])
+DENSITY_EXTRA_GAP = np.array([70.0, 30.0, 10.0])  # mean extra spacing between vehicles beyond the IDM gap (m)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Vectorised lookups over one network's sections.
+
+
+class SceneGeometry:
+    """One network's sections packed into flat arrays for vectorised pose, curvature and limit lookups."""
+
+    def __init__(self, network: roads.RoadNetwork, max_slots: int = 4):
+        sections = network.sections
+        self.network = network
+        counts = np.array([len(s.points) for s in sections])
+        self.base = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self.count = counts
+        self.spacing = np.array([s.spacing for s in sections])
+        self.points = np.concatenate([s.points for s in sections])
+        self.heading = np.concatenate([s.heading for s in sections])
+        self.curvature = np.concatenate([s.curvature for s in sections])
+        self.length = np.array([s.length for s in sections])
+        self.kind = np.array([s.kind for s in sections])
+        self.light = np.array([s.light for s in sections])
+        self.arm = np.array([s.arm for s in sections])
+        self.limit = np.array([s.speed_limit for s in sections])
+        self.limit_known = np.array([s.limit_known for s in sections])
+        self.limit_change = np.array([s.limit_change for s in sections])
+        shape = (len(sections), max_slots)
+        self.num_slots = np.array([s.num_slots for s in sections])
+        self.slot_offset, self.slot_width = np.zeros(shape), np.zeros(shape)
+        self.slot_start, self.slot_end = np.full(shape, np.inf), np.full(shape, -np.inf)
+        for i, s in enumerate(sections):
+            n = s.num_slots
+            self.slot_offset[i, :n], self.slot_width[i, :n] = s.slot_offset, s.slot_width
+            self.slot_start[i, :n], self.slot_end[i, :n] = s.slot_start, s.slot_end
+
+    def _interpolate(self, values, section, station):
+        position = station / self.spacing[section]
+        i0 = np.clip(np.floor(position).astype(np.int64), 0, self.count[section] - 2)
+        frac = position - i0
+        index = self.base[section] + i0
+        if values.ndim == 2:
+            frac = frac[..., None]
+        return values[index] * (1 - frac) + values[index + 1] * frac
+
+    def pose(self, section, station, offset=0.0):
+        """(xy [..., 2], unwrapped heading [...], curvature [...]) at stations, shifted laterally by ``offset``."""
+        heading = self._interpolate(self.heading, section, station)
+        xy = self._interpolate(self.points, section, station)
+        normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+        return xy + np.asarray(offset)[..., None] * normal, heading, self._interpolate(self.curvature, section, station)
+
+    def curvature_at(self, section, station):
+        return self._interpolate(self.curvature, section, station)
+
+    def limit_at(self, section, station):
+        after = (np.asarray(station) >= self.limit_change[section]).astype(np.int64)
+        return self.limit[section, after], self.limit_known[section, after]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Population: who is in the scene and where they start.
+
+
+@dataclasses.dataclass
+class Population:
+    """The agents of one scene before simulation. Road-user row 0 is the ego.
+
+    Road users have per-row arrays (``kind`` :class:`AgentType`, sizes, ``front``/``rear`` extents from the reference
+    point (the rear axle), lateral ``bias`` within the lane, ``spawn_step`` / ``queue_prev`` for vehicles entering later,
+    ``speed0``, driver ``styles`` and ``params``, ``max_speed``, scripted lane-change intent) and a route each.
+    """
+
+    kind: np.ndarray
+    width: np.ndarray
+    length: np.ndarray
+    front: np.ndarray
+    rear: np.ndarray
+    bias: np.ndarray
+    spawn_step: np.ndarray
+    queue_prev: np.ndarray
+    speed0: np.ndarray
+    styles: np.ndarray
+    params: dict
+    max_speed: np.ndarray
+    desire_slot: np.ndarray
+    desire_step: np.ndarray
+    routes: list
+    wander: np.ndarray  # [R, steps] desired-speed multipliers
+    pedestrian_routes: list
+    pedestrian_speed: np.ndarray  # desired walking speed
+    pedestrian_size: np.ndarray  # [P, 2] width, length
+    static_pose: np.ndarray  # [S, 3] parked vehicles then objects
+    static_size: np.ndarray  # [S, 2]
+    static_kind: np.ndarray  # AgentType.VEHICLE (parked) or AgentType.STATIC
+    static_type: np.ndarray  # StaticType, -1 for parked vehicles
+    density: int
+
+
+def _vehicle_sizes(rng, count):
+    """(width, length) of cars, vans and the odd truck or bus."""
+    truck = rng.random(count) < 0.08
+    length = np.where(truck, rng.uniform(8.0, 12.0, count), np.clip(rng.normal(4.7, 0.35, count), 3.9, 5.6))
+    width = np.where(truck, rng.uniform(2.4, 2.6, count), np.clip(rng.normal(1.9, 0.08, count), 1.7, 2.1))
+    return width, length
+
+
+def _ou_wander(rng, count, steps, amplitude):
+    """Slow Ornstein-Uhlenbeck multipliers around 1 (time constant 6 s, unit stationary spread) for desired speeds.
+
+    x_t = decay x_{t-1} + noise_t is x_t = decay^t (x_0 + sum_s noise_s / decay^s): a cumulative sum.
+    """
+    decay = 1.0 - DT / 6.0
+    scale = decay ** np.arange(steps)
+    noise = rng.standard_normal((count, steps)) * np.sqrt(1.0 - decay**2)
+    noise[:, 0] = rng.standard_normal(count)
+    return 1.0 + amplitude[:, None] * scale * np.cumsum(noise / scale, axis=1)
+
+
+def _lane_speed(geom: SceneGeometry, section, station, ratio):
+    limit, _ = geom.limit_at(section, station)
+    curvature = geom.curvature_at(section, station)
+    return np.minimum(ratio * limit, np.sqrt(2.0 / np.maximum(np.abs(curvature), 1e-4)))
+
+
+def _initial_stop_station(network: roads.RoadNetwork, section: int, slot: int, light_at_start) -> float:
+    """Station where a vehicle in this lane must be able to stop at time 0: a red/yellow light or a lane end."""
+    sec = network.sections[section]
+    links = [link for link in network.links_from(section) if link.from_slot == slot]
+    if not links:
+        return sec.slot_end[slot] if sec.slot_end[slot] < sec.length - 0.5 else np.inf
+    light = network.sections[links[0].to_section].light
+    if light >= 0 and light_at_start[light] != Light.GREEN:
+        return sec.slot_end[slot]
+    return np.inf
+
+
+_ROAD_USER_FIELDS = ("kind", "width", "length", "front", "rear", "bias", "speed0", "max_speed", "spawn_step", "queue_prev")
+
+
+def _road_user(kind, width, length, speed, route, *, bias=0.0, rear=None, max_speed=np.inf, spawn_step=0,
+               queue_prev=-1) -> dict:
+    """One road-user row (see :class:`Population`).
+
+    The reference point that follows the route is the rear axle, ``rear`` metres ahead of the rear bumper
+    (default: a typical overhang for the kind). A box centred on the path would swing its tail sideways in a turn.
+    """
+    rear = REAR_OVERHANG[kind] * length if rear is None else rear
+    return dict(kind=kind, width=width, length=length, front=length - rear, rear=rear, bias=bias, speed0=speed,
+                max_speed=max_speed, spawn_step=spawn_step, queue_prev=queue_prev, route=route)
+
+
+def _lane_bias(rng) -> float:
+    """A driver's small habitual offset from the lane centre (m)."""
+    return float(np.clip(rng.normal(0.0, 0.12), -0.3, 0.3))
+
+
+def _ego(rng, network, geom, ego_style, lights0):
+    """The ego's row (at the builder's start, rear-axle reference) and its driver (style id, parameters)."""
+    styles, params = drivers.sample_styles(rng, 1, ego_style)
+    first = network.ego.route[0]
+    speed = float(_lane_speed(geom, first.section, first.entry_station, params["desired_speed_ratio"])[0])
+    speed *= 0.0 if rng.random() < 0.08 else rng.uniform(0.6, 1.0)
+    stop_at = _initial_stop_station(network, first.section, first.entry_slot, lights0)
+    speed = min(speed, np.sqrt(2 * 1.5 * max(0.0, stop_at - first.entry_station - EGO_FRONT - 3.0)))
+    row = _road_user(AgentType.VEHICLE, EGO_WIDTH, EGO_LENGTH, speed, network.ego.route, rear=EGO_REAR)
+    return row, styles[0], {name: value[0] for name, value in params.items()}
+
+
+def _initial_traffic(rng, network, geom, extra_gap, lights0, ego) -> list[dict]:
+    """Vehicles (and a few cyclists on urban roads) filling every road lane, nearest to the ego kept first."""
+    first = ego["route"][0]
+    ego_xy = geom.pose(first.section, first.entry_station)[0]
+    placed = []  # (distance to ego, section, slot, station, speed, width, length)
+    for section_id, sec in enumerate(network.sections):
+        if sec.kind != SectionKind.ROAD:
+            continue
+        for slot in range(sec.num_slots):
+            stop_at = _initial_stop_station(network, section_id, slot, lights0)
+            placed += _fill_lane(rng, geom, section_id, slot, extra_gap, stop_at, first, ego["speed0"], ego_xy)
+    placed.sort(key=lambda row: row[0])
+    cyclists_wanted = int(rng.integers(1, 3)) if network.urban and rng.random() < 0.4 else 0
+    users = []
+    for _, section_id, slot, station, speed, width, length in placed[: ROAD_USER_CAPACITY - 1 - INFLOW_RESERVE]:
+        sec = network.sections[section_id]
+        route = roads.sample_route(rng, network, section_id, slot, station, ROUTE_STEPS, length > LONG_VEHICLE)
+        if cyclists_wanted > 0 and slot == sec.num_slots - 1 and sec.slot_end[slot] >= sec.length - 0.5:
+            cyclists_wanted -= 1  # cyclists ride near the right edge of the outer lane, at their own top speed
+            top = rng.uniform(4.0, 6.5)
+            users.append(_road_user(AgentType.BICYCLE, rng.uniform(0.6, 0.8), rng.uniform(1.6, 1.9), min(speed, top),
+                                    route, bias=-(sec.slot_width[slot] / 2 - 0.75), max_speed=top))
+        else:
+            users.append(_road_user(AgentType.VEHICLE, width, length, speed, route, bias=_lane_bias(rng)))
+    return users
+
+
+def _inflow(rng, network, geom, extra_gap, capacity: int) -> list[dict]:
+    """Vehicles entering at the world's edges: Poisson arrivals per entry lane, earliest first, up to capacity.
+
+    Arrivals on one entry lane queue behind each other (``queue_prev``) and enter when the lane is clear.
+    """
+    arrivals = []
+    for section_id, sec in enumerate(network.sections):
+        if sec.kind != SectionKind.ROAD:
+            continue
+        for slot in range(sec.num_slots):
+            if sec.slot_start[slot] > 0 or network.has_predecessor(section_id, slot):
+                continue
+            lane_speed = float(_lane_speed(geom, section_id, 0.0, 1.0))
+            headway = (extra_gap + 8.0 + 1.2 * lane_speed) / max(lane_speed, 3.0)
+            t = rng.exponential(headway)
+            while t < SIM_DURATION - 3.0:
+                arrivals.append((t, section_id, slot, lane_speed * rng.uniform(0.75, 0.95)))
+                t += rng.exponential(headway)
+    arrivals = sorted(arrivals)[:capacity]
+    widths, lengths = _vehicle_sizes(rng, len(arrivals))
+    users, last_on_lane = [], {}
+    for n, (t, section_id, slot, speed) in enumerate(arrivals):
+        route = roads.sample_route(rng, network, section_id, slot, 0.0, ROUTE_STEPS, lengths[n] > LONG_VEHICLE)
+        users.append(_road_user(AgentType.VEHICLE, widths[n], lengths[n], speed, route, bias=_lane_bias(rng),
+                                spawn_step=int(round(t / DT)), queue_prev=last_on_lane.get((section_id, slot), -1)))
+        last_on_lane[(section_id, slot)] = n  # an index among the arrivals; shifted to a row below
+    return users
+
+
+def _lane_change_intents(rng, network, routes, kind):
+    """(desire_slot, desire_step) per road user: the ego's scripted change, and ~12 % of other vehicles' own."""
+    count = len(routes)
+    desire_slot = np.full(count, -1)
+    desire_step = np.full(count, np.iinfo(np.int32).max)
+    if network.ego.desire_slot >= 0:
+        desire_slot[0], desire_step[0] = network.ego.desire_slot, int(network.ego.desire_time / DT)
+    wants_change = (kind == AgentType.VEHICLE) & (rng.random(count) < 0.12)
+    wants_change[0] = False  # the ego's intent comes from its road builder
+    for i in np.flatnonzero(wants_change):
+        step = routes[i][0]
+        sec = network.sections[step.section]
+        if step.exit_slot < 0 and sec.num_slots >= 2 and sec.kind == SectionKind.ROAD:
+            target = step.entry_slot + rng.choice([-1, 1])
+            if 0 <= target < sec.num_slots:
+                desire_slot[i], desire_step[i] = target, int(rng.uniform(0, SIM_DURATION) / DT)
+    return desire_slot, desire_step
+
+
+def _standing_agents(rng, network):
+    """Parked vehicles and static objects: (pose [S, 3], size [S, 2], AgentType [S], StaticType or -1 [S])."""
+    parked = network.parking_spots[:PARKED_CAPACITY]
+    parked_width, parked_length = _vehicle_sizes(rng, len(parked))
+    parked_length = np.minimum(parked_length, 5.4)  # no parked trucks: they would overhang the strip
+    shoulder = network.shoulder_spots
+    if len(shoulder) and len(parked):  # keep shoulder objects off the parked cars
+        shoulder = shoulder[np.min(np.linalg.norm(shoulder[:, None, :2] - parked[None, :, :2], axis=-1), axis=1) > 4.0]
+    objects = np.concatenate([network.cone_spots, shoulder])[:STATIC_OBJECT_CAPACITY]
+    object_types = np.concatenate([
+        np.full(len(network.cone_spots), StaticType.TRAFFIC_CONE),
+        rng.choice([StaticType.CZONE_SIGN, StaticType.BARRIER, StaticType.GENERIC], len(shoulder)),
+    ]).astype(np.int64)[:STATIC_OBJECT_CAPACITY]
+    object_size = np.zeros((len(objects), 2))
+    for n, t in enumerate(object_types):
+        (w_lo, w_hi), (l_lo, l_hi) = STATIC_SIZES[StaticType(t)]
+        object_size[n] = rng.uniform(w_lo, w_hi), rng.uniform(l_lo, l_hi)
+    return (
+        np.concatenate([parked, objects]).reshape(-1, 3),
+        np.concatenate([np.stack([parked_width, parked_length], -1), object_size]).reshape(-1, 2),
+        np.array([AgentType.VEHICLE] * len(parked) + [AgentType.STATIC] * len(objects), np.int64),
+        np.concatenate([np.full(len(parked), -1), object_types]).astype(np.int64),
+    )
+
+
+def populate(rng: np.random.Generator, network: roads.RoadNetwork, geom: SceneGeometry, ego_style: int | None = None):
+    """Places the ego, traffic, pedestrians, parked vehicles and static objects for one scene."""
+    density = int(rng.choice(len(Density), p=DENSITY_PROBABILITIES))
+    extra_gap = DENSITY_EXTRA_GAP[density]
+    lights0 = network.lights.states(1, DT)[:, 0] if network.lights is not None else np.zeros(0)
+
+    ego, ego_style_id, ego_params = _ego(rng, network, geom, ego_style, lights0)
+    users = [ego] + _initial_traffic(rng, network, geom, extra_gap, lights0, ego)
+    num_initial = len(users)
+    inflow = _inflow(rng, network, geom, extra_gap, ROAD_USER_CAPACITY - num_initial)
+    for user in inflow:
+        user["queue_prev"] = user["queue_prev"] + num_initial if user["queue_prev"] >= 0 else -1
+    users += inflow
+    rows = {name: np.array([user[name] for user in users]) for name in _ROAD_USER_FIELDS}
+    routes = [user["route"] for user in users]
+
+    styles, params = drivers.sample_styles(rng, len(users))
+    styles[0] = ego_style_id
+    for name in drivers.PARAMETER_NAMES:
+        params[name][0] = ego_params[name]
+    desire_slot, desire_step = _lane_change_intents(rng, network, routes, rows["kind"])
+    wander = _ou_wander(rng, len(users), WARMUP_STEPS + LOG_PAST_STEPS + LOG_FUTURE_STEPS, params["speed_wander"])
+
+    ped_routes = network.pedestrian_routes[:PEDESTRIAN_CAPACITY]
+    ped_speed = np.clip(rng.normal(1.3, 0.15, len(ped_routes)), 0.9, 1.7)
+    ped_size = rng.uniform(0.5, 0.8, (len(ped_routes), 2))
+    static_pose, static_size, static_kind, static_type = _standing_agents(rng, network)
+    return Population(
+        **rows,
+        styles=styles,
+        params=params,
+        desire_slot=desire_slot,
+        desire_step=desire_step,
+        routes=routes,
+        wander=wander,
+        pedestrian_routes=ped_routes,
+        pedestrian_speed=ped_speed,
+        pedestrian_size=ped_size,
+        static_pose=static_pose,
+        static_size=static_size,
+        static_kind=static_kind,
+        static_type=static_type,
+        density=density,
+    )
+
+
+def _fill_lane(rng, geom, section, slot, extra_gap, stop_at, ego_step, ego_speed, ego_xy):
+    """Vehicles along one lane with IDM-like gaps, none crowding the ego.
+
+    Spacing is drawn from the downstream end: each gap is the lane's car-following gap (2 m + 1.2 s at its
+    typical speed) plus an exponential extra of mean ``extra_gap``. Speeds follow the lane (limit, curvature) and
+    allow a comfortable stop before ``stop_at``.
+
+    Returns rows (distance to the ego, section, slot, rear-axle station, speed, width, length).
+    """
+    lo, hi = geom.slot_start[section, slot] + 3.0, min(geom.slot_end[section, slot], geom.length[section]) - 3.0
+    if hi - lo < 6.0:
+        return []
+    typical = float(_lane_speed(geom, np.array(section), np.array((lo + hi) / 2), 0.9))
+    base_gap = 2.0 + 1.2 * typical
+    count = int(min(64, (hi - lo) / (base_gap + 4.0) + 1))
+    width, length = _vehicle_sizes(rng, count)
+    gaps = rng.exponential(extra_gap, count) + base_gap
+    gaps[0] -= base_gap  # the first vehicle's gap is to the lane end, not to a leader
+    front = hi - np.cumsum(gaps) - np.concatenate([[0.0], np.cumsum(length[:-1])])  # front bumpers
+    rear = front - length
+    keep = rear >= lo
+    if ego_step.section == section and ego_step.entry_slot == slot:
+        clear_ahead = ego_step.entry_station + EGO_FRONT + 2.0 + 1.5 * ego_speed
+        clear_behind = ego_step.entry_station - EGO_REAR - 2.0 - 1.2 * typical
+        keep &= (rear > clear_ahead) | (front < clear_behind)
+    if not keep.any():
+        return []
+    front, width, length = front[keep], width[keep], length[keep]
+    axle = front - length * (1.0 - REAR_OVERHANG[AgentType.VEHICLE])  # the simulated reference point
+    speed = _lane_speed(geom, np.full(len(axle), section), axle, rng.uniform(0.8, 1.0, len(axle)))
+    speed = np.minimum(speed, np.sqrt(2 * 1.5 * np.maximum(0.0, stop_at - front - 3.0)))
+    xy = geom.pose(np.full(len(axle), section), axle)[0]
+    distance = np.linalg.norm(xy - ego_xy, axis=-1)
+    return [(float(r), section, slot, float(c), float(v), float(w), float(l))
+            for r, c, v, w, l in zip(distance, axle, speed, width, length)]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Packing a batch of populations into padded arrays.
+
+
+def _conflicting_connectors(geom: SceneGeometry) -> np.ndarray:
+    """[NS, NS] bool: connectors from different approaches whose paths come within a vehicle width."""
+    sections = geom.network.sections
+    ns = len(sections)
+    conflict = np.zeros((ns, ns), bool)
+    connectors = [i for i, s in enumerate(sections) if s.kind == SectionKind.CONNECTOR]
+    if not connectors:
+        return conflict
+    samples = [geometry.resample_polyline_by_spacing(sections[i].points, 1.5) for i in connectors]
+    for a, ia in enumerate(connectors):
+        for b in range(a + 1, len(connectors)):
+            ib = connectors[b]
+            if sections[ia].arm == sections[ib].arm:
+                continue
+            d = np.linalg.norm(samples[a][:, None] - samples[b][None], axis=-1).min()
+            conflict[ia, ib] = conflict[ib, ia] = d < 3.0
+    return conflict
+
+
+def _sibling_connectors(network: roads.RoadNetwork) -> dict:
+    """{connector: all connectors (itself included) that leave the same lane}."""
+    by_lane = {}
+    for link in network.links:
+        if network.sections[link.to_section].kind == SectionKind.CONNECTOR:
+            by_lane.setdefault((link.from_section, link.from_slot), []).append(link.to_section)
+    return {c: tuple(group) for group in by_lane.values() for c in group}
+
+
+def _crosswalk_intervals(geom: SceneGeometry) -> dict:
+    """{(section, slot, crosswalk): (first, last) station of the lane centre inside the crosswalk polygon}."""
+    network = geom.network
+    intervals = {}
+    if not network.crosswalks:
+        return intervals
+    boxes = np.array([[polygon.min(0) - 5.0, polygon.max(0) + 5.0] for polygon in network.crosswalks])
+    for i, sec in enumerate(network.sections):
+        if sec.kind == SectionKind.WALKWAY:
+            continue
+        lo, hi = sec.points.min(0), sec.points.max(0)
+        near = np.flatnonzero(np.all(hi >= boxes[:, 0], axis=1) & np.all(lo <= boxes[:, 1], axis=1))
+        if not len(near):
+            continue
+        stations = np.arange(len(sec.points)) * sec.spacing
+        centres, _ = sec.pose(stations[None, :], sec.slot_offset[:, None])  # [slots, Q, 2]
+        for c in near:
+            in_box = np.all((centres >= boxes[c, 0]) & (centres <= boxes[c, 1]), axis=-1)
+            for slot in np.flatnonzero(in_box.any(axis=1)):
+                candidates = np.flatnonzero(in_box[slot])
+                inside = candidates[geometry.point_in_polygon(centres[slot, candidates], network.crosswalks[c])]
+                if len(inside):
+                    intervals[(i, int(slot), int(c))] = (stations[inside[0]], stations[inside[-1]])
+    return intervals
+
+
+def pack(populations: list[Population], geoms: list[SceneGeometry]) -> dict:
+    """Pads a batch of scenes into the arrays :func:`simulate` reads (leading axis = scene)."""
+    B = len(populations)
+    R, P, K = ROAD_USER_CAPACITY, PEDESTRIAN_CAPACITY, ROUTE_STEPS
+    NS = max(len(g.length) for g in geoms)
+    NC = max(1, max(len(g.network.crosswalks) for g in geoms))
+    NSLOT = geoms[0].slot_offset.shape[1]
+    total_steps = WARMUP_STEPS + LOG_PAST_STEPS + LOG_FUTURE_STEPS
+    path_lengths = [sum(s.exit_station - s.entry_station for s in r) for pop in populations for r in pop.routes]
+    # Beyond what the fastest driver can cover in the simulation the profile is never read (it clamps to its end).
+    reach = roads.ROUTE_SPEED_MARGIN * roads.HIGHWAY_LIMITS.max() * SIM_DURATION
+    QP = int(np.ceil(min(max(path_lengths), reach) / CAP_SPACING)) + 2
+
+    f = lambda shape, value=0.0: np.full((B,) + shape, value, np.float64)  # noqa: E731
+    i = lambda shape, value=0: np.full((B,) + shape, value, np.int64)  # noqa: E731
+    out = dict(
+        exists=np.zeros((B, R), bool), kind=i((R,)), width=f((R,)), front=f((R,)), rear=f((R,)), bias=f((R,)),
+        spawn_step=i((R,), 10**9), queue_prev=i((R,), -1), speed0=f((R,)), max_speed=f((R,), np.inf),
+        desire_slot=i((R,), -1), desire_step=i((R,), 10**9), wander=f((R, total_steps), 1.0),
+        route_sec=i((R, K)), route_entry=f((R, K)), route_slot=i((R, K)), route_exit_slot=i((R, K), -1),
+        route_exit=f((R, K)), path_start=f((R, K + 1), np.inf), path_length=f((R,)),
+        offset_table=f((R, NS), np.nan), planned_d=f((R, NS)), cap=f((R, QP), 0.5),
+        stop_p=f((R, STOP_LINES), np.inf), stop_light=i((R, STOP_LINES)), stop_conn=i((R, STOP_LINES)),
+        cw_entry=f((R, NC), np.nan), cw_exit=f((R, NC), np.nan),
+        slot_offset=f((NS, NSLOT)), slot_width=f((NS, NSLOT)), slot_start=f((NS, NSLOT), np.inf),
+        slot_end=f((NS, NSLOT), -np.inf), num_slots=i((NS,)), section_kind=i((NS,), SectionKind.WALKWAY),
+        conflict=np.zeros((B, NS, NS), bool), lights=np.full((B, 4, total_steps), Light.UNKNOWN, np.int8),
+        ped_exists=np.zeros((B, P), bool), ped_speed=f((P,), 1.0), ped_length=f((P,)), ped_cw=i((P,)),
+        ped_cw_entry=f((P,), np.nan), ped_cw_exit=f((P,), np.nan), ped_path_length=f((P,)),
+        ped_section=i((P,)),
+    )
+    out["path_start"][..., 0] = 0.0  # padding rows sit at the start of an empty route
+    for name in drivers.PARAMETER_NAMES:
+        out[name] = f((R,), 1.0)
+    for b, (pop, geom) in enumerate(zip(populations, geoms)):
+        n = len(pop.routes)
+        out["exists"][b, :n] = True
+        for name in ("kind", "width", "front", "rear", "bias", "spawn_step", "queue_prev", "speed0", "max_speed",
+                     "desire_slot", "desire_step"):
+            out[name][b, :n] = getattr(pop, name)
+        out["wander"][b, :n] = pop.wander
+        for name in drivers.PARAMETER_NAMES:
+            out[name][b, :n] = pop.params[name]
+        ns = len(geom.length)
+        out["slot_offset"][b, :ns], out["slot_width"][b, :ns] = geom.slot_offset, geom.slot_width
+        out["slot_start"][b, :ns], out["slot_end"][b, :ns] = geom.slot_start, geom.slot_end
+        out["num_slots"][b, :ns], out["section_kind"][b, :ns] = geom.num_slots, geom.kind
+        out["conflict"][b, :ns, :ns] = _conflicting_connectors(geom)
+        if geom.network.lights is not None:
+            out["lights"][b] = geom.network.lights.states(total_steps, DT)
+        intervals = _crosswalk_intervals(geom)
+        siblings = _sibling_connectors(geom.network)
+        for r, route in enumerate(pop.routes):
+            start, stops = 0.0, 0
+            for k, step in enumerate(route):
+                out["route_sec"][b, r, k], out["route_entry"][b, r, k] = step.section, step.entry_station
+                out["route_slot"][b, r, k], out["route_exit_slot"][b, r, k] = step.entry_slot, step.exit_slot
+                out["route_exit"][b, r, k], out["path_start"][b, r, k] = step.exit_station, start
+                # Connectors leaving the same lane overlap where they start: a vehicle on a sibling connector
+                # counts as being on this route there (so it is followed, not driven into).
+                for section in siblings.get(step.section, (step.section,)):
+                    out["offset_table"][b, r, section] = start - step.entry_station
+                    out["planned_d"][b, r, section] = geom.slot_offset[step.section, step.entry_slot] + pop.bias[r]
+                light = geom.light[step.section]
+                if light >= 0 and stops < STOP_LINES:
+                    out["stop_p"][b, r, stops], out["stop_light"][b, r, stops] = start, light
+                    out["stop_conn"][b, r, stops] = step.section
+                    stops += 1
+                for c in range(len(geom.network.crosswalks)):
+                    interval = intervals.get((step.section, step.entry_slot, c))
+                    if interval is not None and interval[1] > step.entry_station:
+                        out["cw_entry"][b, r, c] = interval[0] - step.entry_station + start
+                        out["cw_exit"][b, r, c] = interval[1] - step.entry_station + start
+                start += step.exit_station - step.entry_station
+            out["path_start"][b, r, len(route)] = start
+            out["path_length"][b, r] = start
+            out["route_sec"][b, r, len(route):] = route[-1].section  # padding never reached (p < path_length)
+        out["cap"][b, :n] = _desired_speed_profiles(pop, geom, out, b, QP)
+        for q, route in enumerate(pop.pedestrian_routes):
+            out["ped_exists"][b, q] = True
+            out["ped_speed"][b, q] = pop.pedestrian_speed[q]
+            out["ped_length"][b, q] = pop.pedestrian_size[q, 1]
+            out["ped_section"][b, q] = route.section
+            out["ped_cw"][b, q] = max(route.crosswalk, 0)
+            out["ped_cw_entry"][b, q], out["ped_cw_exit"][b, q] = route.crosswalk_entry, route.crosswalk_exit
+            out["ped_path_length"][b, q] = geom.length[route.section]
+    return out
+
+
+def _desired_speed_profiles(pop: Population, geom: SceneGeometry, packed: dict, b: int, num_samples: int):
+    """[R, Q] desired speed (station units) along each road user's route, sampled every CAP_SPACING metres.
+
+    The cap is min(style ratio x limit, the user's top speed, the comfortable curve speed), divided by the lane's
+    stretch factor 1 - curvature x offset (speeds are in reference-station units), and then made anticipatory: the
+    driver starts slowing for a lower cap ahead at a gentle deceleration (60 % of its comfortable one).
+    """
+    n = len(pop.routes)
+    p = np.arange(num_samples) * CAP_SPACING
+    starts = packed["path_start"][b, :n]  # [n, K+1]
+    k = np.clip(np.sum(p[None, :, None] >= starts[:, None, 1:ROUTE_STEPS], axis=-1), 0, ROUTE_STEPS - 1)
+    section = np.take_along_axis(packed["route_sec"][b, :n], k, axis=1)
+    station = p[None] - np.take_along_axis(starts, k, axis=1) + np.take_along_axis(packed["route_entry"][b, :n], k, 1)
+    station = np.clip(station, 0.0, geom.length[section])
+    slot = np.take_along_axis(packed["route_slot"][b, :n], k, axis=1)
+    offset = geom.slot_offset[section, slot] + pop.bias[:, None]
+    curvature = geom.curvature_at(section, station)
+    stretch = np.clip(1.0 - curvature * offset, 0.5, 1.5)
+    lane_curvature = np.abs(curvature) / stretch
+    limit, _ = geom.limit_at(section, station)
+    cap = np.minimum(pop.params["desired_speed_ratio"][:, None] * limit, pop.max_speed[:, None])
+    cap = np.minimum(cap, np.sqrt(pop.params["lateral_accel"][:, None] / np.maximum(lane_curvature, 1e-4)))
+    cap = cap / stretch
+    decel = 0.6 * pop.params["comfortable_decel"][:, None]
+    # v(p)^2 = min over p' >= p of cap(p')^2 + 2 decel (p' - p): a reversed running minimum.
+    reach = cap**2 + 2 * decel * p[None]
+    reach = np.minimum.accumulate(reach[:, ::-1], axis=1)[:, ::-1]
+    return np.sqrt(np.maximum(reach - 2 * decel * p[None], 0.25))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The simulation.
+
+
+class _Gather:
+    """Flat-index gathers over a [B, R] batch of scenes x road users (much cheaper than take_along_axis)."""
+
+    def __init__(self, num_scenes: int, num_agents: int):
+        self.agent_row = np.arange(num_scenes * num_agents, dtype=np.int32).reshape(num_scenes, num_agents)
+        self.scene_row = np.arange(num_scenes)[:, None]
+
+    def agent(self, table: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """table[b, r, index[b, r]] for a contiguous [B, R, X] table."""
+        return table.reshape(-1)[self.agent_row * table.shape[-1] + index]
+
+    def scene(self, table: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """table[b, index[b, ...]] for a contiguous [B, Y] table."""
+        scene_row = self.scene_row.reshape((-1,) + (1,) * (index.ndim - 1))
+        return table.reshape(-1)[scene_row * table.shape[-1] + index]
+
+    def pairwise(self, table: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """table[b, i, index[b, j]] -> [B, R, R] for a contiguous [B, R, X] table."""
+        return table.reshape(-1)[(self.agent_row * table.shape[-1])[:, :, None] + index.astype(np.int32)[:, None, :]]
+
+    def nearest(self, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(index, value) of the row minimum of [B, R, R] gaps."""
+        index = np.argmin(gaps, axis=2)
+        return index, gaps.reshape(-1)[self.agent_row * gaps.shape[-1] + index]
+
+
+def _connector_occupied(section, station, k, p, dist_stop, active, rear, x, g, section_is_connector):
+    """[B, R] the connector each road user occupies, -1 for none.
+
+    A vehicle occupies a connector from the moment its front crosses the stop line until its rear has left the
+    connector (a long truck's centre may already be on the exit arm while its tail still blocks the box).
+    """
+    on_connector = g.scene(section_is_connector, section) > 0
+    previous = g.agent(x["route_sec"], np.maximum(k - 1, 0))
+    tail_inside = (k > 0) & (g.scene(section_is_connector, previous) > 0) & (station - rear < 0)
+    entering = (dist_stop < 0) & (p[..., None] < x["stop_p"])  # front over the line, reference not yet
+    entering_connector = np.max(np.where(entering, x["stop_conn"], -1), axis=-1)
+    box = np.where(on_connector, section, np.where(tail_inside, previous, entering_connector))
+    return np.where(active, box, -1)
+
+
+def _idm_terms(v, v_lead, gap, s0, headway, sqrt_ab):
+    """(s*/s)^2 of the IDM for one obstacle; 0 where the gap is infinite."""
+    s_star = s0 + np.maximum(0.0, v * headway + v * (v - v_lead) / (2 * sqrt_ab))
+    return np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
+
+
+def simulate(packed: dict, num_steps: int) -> dict:
+    """Runs the batch for ``num_steps`` steps of DT; returns per-step records (leading axis = step).
+
+    Records: road users ``p``, ``v``, ``d`` (lateral offset), ``dd`` (d offset per station metre), ``k`` (route step),
+    ``slot`` (lane slot; the origin slot during a lane change), ``active``; pedestrians ``ped_p``, ``ped_v``,
+    ``ped_active``.
+    """
+    x = packed
+    B, R = x["exists"].shape
+    NS, NSLOT = x["slot_offset"].shape[1:]
+    NC = x["cw_entry"].shape[-1]
+    QP = x["cap"].shape[-1]
+    g = _Gather(B, R)
+    agent_index = np.arange(R)
+    not_self = ~np.eye(R, dtype=bool)[None]
+    # At equal positions the higher row counts as ahead (a 1 mm nudge), so two level vehicles never both lead.
+    tie_break = np.where(agent_index[None, None, :] > agent_index[None, :, None], 1e-3, 0.0).astype(np.float32)
+    half_width = x["width"] / 2
+    reach = np.maximum(x["front"], x["rear"])  # how far a yawed box can swing out sideways
+    min_forced_length = np.maximum(MIN_FORCED_LANE_CHANGE_LENGTH, 1.5 * (x["front"] + x["rear"]))  # long: gentler
+    front, rear = x["front"], x["rear"]
+    # Pairwise [B, R, R] quantities are float32 (half the memory traffic; centimetre-exact at 1 km).
+    f32 = np.float32
+    front_i, rear_j = front[:, :, None].astype(f32), rear[:, None, :].astype(f32)
+    front32 = front.astype(f32)
+    front_j, rear_i = front[:, None, :].astype(f32), rear[:, :, None].astype(f32)
+    lateral_margin = f32(LATERAL_MARGIN)
+    sqrt_ab = np.sqrt(x["max_accel"] * x["comfortable_decel"])
+    is_cyclist = x["kind"] == AgentType.BICYCLE
+    section_is_road = (x["section_kind"] == SectionKind.ROAD).astype(np.int8)
+    section_is_connector = (x["section_kind"] == SectionKind.CONNECTOR).astype(np.int8)
+    flat_conflict = x["conflict"].reshape(B, NS * NS).astype(np.int8)
+    slot_offset, slot_start, slot_end = (x[name].reshape(B, NS * NSLOT) for name in ("slot_offset", "slot_start", "slot_end"))
+    route_tables = {name: np.ascontiguousarray(x[name]) for name in ("route_slot", "route_sec", "path_start",
+                                                                     "route_entry", "route_exit", "route_exit_slot")}
+    path_bounds = x["path_start"][..., 1:ROUTE_STEPS]
+    # One gather serves both per-section tables of the leader search.
+    section_tables = (x["offset_table"] + 1j * x["planned_d"]).astype(np.complex64)
+    wander = x["wander"]
+    lights = x["lights"]
+    stop_light_rows = x["stop_light"] * lights.shape[-1]
+    # Seconds until each light next shows red (0 while red), for the yellow decision.
+    time_to_red = np.zeros(lights.shape)
+    time_to_red[..., -1] = np.where(lights[..., -1] == Light.RED, 0.0, 1e6)  # "not within the simulation"
+    for t in range(lights.shape[-1] - 2, -1, -1):
+        time_to_red[..., t] = np.where(lights[..., t] == Light.RED, 0.0, time_to_red[..., t + 1] + DT)
+    conflict_base = x["stop_conn"] * NS
+
+    active = x["exists"] & (x["spawn_step"] == 0)
+    ever_active = active.copy()
+    done = np.zeros((B, R), bool)
+    p = np.zeros((B, R))
+    v = np.where(active, x["speed0"], 0.0)
+    a = np.zeros((B, R))
+    slot = x["route_slot"][..., 0].copy()
+    k_prev = np.zeros((B, R), np.int64)
+    lc_active = np.zeros((B, R), bool)
+    lc_from, lc_to, lc_s0, lc_len = np.zeros((B, R)), np.zeros((B, R)), np.zeros((B, R)), np.ones((B, R))
+    lc_slot = slot.copy()
+    yellow_choice = np.zeros((B, R, STOP_LINES), np.int8)  # 0 undecided, 1 stop, 2 go
+    yield_to = np.full((B, R), -1)  # the lane claimant a driver is letting in, -1 for none
+    leader, lead_gap = np.zeros((B, R), np.int64), np.full((B, R), np.inf)
+
+    ped_p = np.zeros(x["ped_exists"].shape)
+    ped_v = np.where(x["ped_exists"], x["ped_speed"], 0.0)
+    ped_active = x["ped_exists"].copy()
+    committed = np.zeros(ped_p.shape, bool)
+    has_cw = np.isfinite(x["ped_cw_entry"])
+    ped_cw_onehot = (x["ped_cw"][..., None] == np.arange(NC)) & has_cw[..., None]
+    # Per pedestrian, every road user's crosswalk entry / exit on that pedestrian's crosswalk: [B, P, R].
+    ped_rows = x["ped_cw"][..., None]
+    cw_entry_q = np.take_along_axis(np.swapaxes(x["cw_entry"], 1, 2), np.broadcast_to(ped_rows, ped_rows.shape[:2] + (R,)), 1)
+    cw_exit_q = np.take_along_axis(np.swapaxes(x["cw_exit"], 1, 2), np.broadcast_to(ped_rows, ped_rows.shape[:2] + (R,)), 1)
+    cw_relevant = np.isfinite(cw_entry_q)
+
+    names = ("p", "v", "d", "dd", "k", "slot", "active", "ped_p", "ped_v", "ped_active")
+    records = {name: np.zeros((num_steps,) + (ped_p.shape if name.startswith("ped") else (B, R)),
+                              bool if name.endswith("active") else np.int64 if name in ("k", "slot") else np.float64)
+               for name in names}
+    for t in range(num_steps):
+        # Where each road user is: route step, section, station, lane and lateral offset.
+        k = np.sum(p[..., None] >= path_bounds, axis=-1)
+        entered = k > k_prev
+        k_prev = k
+        slot = np.where(entered, g.agent(route_tables["route_slot"], k), slot)
+        lc_active &= ~entered
+        section = g.agent(route_tables["route_sec"], k)
+        station = p - g.agent(route_tables["path_start"], k) + g.agent(route_tables["route_entry"], k)
+        exit_station = g.agent(route_tables["route_exit"], k)
+        exit_slot = g.agent(route_tables["route_exit_slot"], k)
+        progress = (station - lc_s0) / lc_len
+        finished = lc_active & (progress >= 1.0)
+        slot = np.where(finished, lc_slot, slot)
+        lc_active &= ~finished
+        blend, blend_rate = geometry.smoothstep5(progress)
+        slot_index = section * NSLOT + slot
+        lane_d = g.scene(slot_offset, slot_index) + x["bias"]
+        d = np.where(lc_active, lc_from + (lc_to - lc_from) * blend, lane_d)
+        dd = np.where(lc_active, (lc_to - lc_from) * blend_rate / lc_len, 0.0)
+        for name, value in zip(names, (p, v, d, dd, k, slot, active, ped_p, ped_v, ped_active)):
+            records[name][t] = value
+
+        # Lateral half-extent of each box: a vehicle yawed by a lane change reaches further sideways.
+        yaw = np.arctan(dd)
+        half_extent = half_width * np.cos(yaw) + reach * np.abs(np.sin(yaw))
+
+        # Mandatory lane changes: the lane ends, or the route needs another lane before the section ends.
+        current_end = g.scene(slot_end, slot_index)
+        lane_ends = current_end < exit_station - 0.5
+        wrong_slot = (exit_slot >= 0) & (slot != exit_slot)
+        deadline = np.minimum(np.where(lane_ends, current_end, np.inf), np.where(wrong_slot, exit_station, np.inf))
+        # A driver in the wrong lane stops well before the section's end, so a short change still fits before it.
+        stop_margin = np.where(lane_ends, 1.0, min_forced_length + 6.0)
+        gap_deadline = np.where(~lc_active, deadline - station - front - stop_margin, np.inf)
+        left_slot_end = g.scene(slot_end, np.maximum(slot_index - 1, 0))
+        end_direction = np.where((slot > 0) & (left_slot_end > current_end), -1, 1)
+        forced_direction = np.where(wrong_slot, np.sign(exit_slot - slot), np.where(lane_ends, end_direction, 0))
+        # A driver near the end of its lane claims the next lane (zipper merge): see the courtesy term below.
+        announce = active & ~lc_active & (forced_direction != 0) & (deadline - station < ANNOUNCE_DISTANCE)
+        target_d = np.where(lc_active, lc_to, d)
+
+        def gap_to(other):
+            """Gap from each road user to road user ``other`` if it is ahead on its route (else inf)."""
+            on_route = g.scene(station, other) + g.agent(section_tables, g.scene(section, other)).real
+            gap = on_route - p - front - g.scene(rear, other)
+            return np.where(g.scene(active, other) & (on_route > p) & np.isfinite(gap), gap, np.inf)
+
+        # The leader: nearest road user ahead on one's route that overlaps one's lane laterally. Both sides use
+        # the span up to a lane change's target: a follower reacts when the lane change starts, and a lane
+        # changer already minds the lane it is moving into.
+        # The full pairwise search runs at 5 Hz (even steps, where lane-change decisions and arrivals are made);
+        # in between, each driver re-measures the gap to the leader it found (a 0.1 s reaction time to new ones).
+        full_search = t % 2 == 0
+        station32, p32 = station.astype(f32), p.astype(f32)
+        if full_search:
+            tables_ij = g.pairwise(section_tables, section)  # one gather: offset (real) and planned offset (imag)
+            offset_ij, planned_ij = tables_ij.real, tables_ij.imag
+            p_ij = station32[:, None, :] + offset_ij  # j's position in i's route coordinate (NaN: not on i's route)
+            same_section = section[:, :, None] == section[:, None, :]
+            # The lateral span a road user occupies: its (yawed) box now and its plain box at a lane change's target.
+            width32 = half_width.astype(f32)
+            lo = np.minimum(d - half_extent, target_d - half_width).astype(f32)
+            hi = np.maximum(d + half_extent, target_d + half_width).astype(f32)
+            hw_i = width32[:, :, None] + lateral_margin
+            lo_ij = np.where(same_section, (lo - lateral_margin)[:, :, None], planned_ij - hw_i)
+            hi_ij = np.where(same_section, (hi + lateral_margin)[:, :, None], planned_ij + hw_i)
+            lo_j, hi_j = lo[:, None, :], hi[:, None, :]
+            lateral = (lo_j < hi_ij) & (hi_j > lo_ij) & (active[:, None, :] & not_self)
+            p_i = p32[:, :, None]
+            ahead = p_ij + tie_break > p_i
+            gap_ij = p_ij - (p32 + front32)[:, :, None] - rear_j
+            leader, lead_gap = g.nearest(np.where(lateral & ahead, gap_ij, np.inf))
+            lead_gap = lead_gap.astype(np.float64)
+        else:
+            lead_gap = np.where(np.isfinite(lead_gap), gap_to(leader), np.inf)
+        lead_v = g.scene(v, leader)
+
+        # Pedestrians decide to cross when every approaching vehicle is past the crosswalk or can stop for it.
+        at_kerb = ped_active & has_cw & ~committed & (x["ped_cw_entry"] - ped_p < 2.5)
+        if at_kerb.any():
+            vehicle_v = v[:, None, :]
+            passed = (p - rear)[:, None, :] > cw_exit_q
+            can_stop = cw_entry_q - (p + front)[:, None, :] > vehicle_v**2 / (2 * CROSSWALK_STOP_DECEL) + 0.8 * vehicle_v + 3.0
+            clear = np.all(~(active[:, None, :] & cw_relevant) | passed | can_stop, axis=2)
+            committed |= at_kerb & clear
+        on_crosswalk = committed & ped_active & (ped_p < x["ped_cw_exit"])
+        occupied = np.any(ped_cw_onehot & on_crosswalk[..., None], axis=1)  # [B, NC]
+
+        # Stop lines: red, yellow-and-stopping, or a vehicle from another approach still in a crossing connector.
+        dist_stop = x["stop_p"] - (p + front)[..., None]
+        light = g.scene(lights.reshape(B, -1), stop_light_rows + t)
+        yellow = light == Light.YELLOW
+        # Yellow: stop if that is comfortable for the driver's style; otherwise go, but only while the front
+        # still reaches the line before red at the current speed; a driver who cannot make it stops if it still can.
+        need = v[..., None] ** 2 / (2 * np.maximum(dist_stop, 0.1))
+        remaining = g.scene(time_to_red.reshape(B, -1), stop_light_rows + t)
+        slowing = np.minimum(a, 0.0)[..., None]
+        stop_time = np.where(slowing < 0, v[..., None] / np.maximum(-slowing, 1e-6), np.inf)
+        horizon = np.minimum(remaining, stop_time)  # distance reachable before red at the current deceleration
+        can_clear = dist_stop <= v[..., None] * horizon + 0.5 * slowing * horizon**2 - 0.5
+        can_stop = (need <= DILEMMA_DECEL) & (dist_stop > 0)
+        comfortable = (need <= x["yellow_stop_decel"][..., None]) & (dist_stop > 0)
+        first_choice = np.where(comfortable | (~can_clear & can_stop), 1, 2).astype(np.int8)
+        yellow_choice = np.where(yellow_choice == 0, first_choice, yellow_choice)
+        yellow_choice = np.where((yellow_choice == 2) & ~can_clear & can_stop, 1, yellow_choice)
+        yellow_choice = np.where(yellow, yellow_choice, 0).astype(np.int8)
+        # Only vehicles close to a stop line look for conflicting traffic in the box.
+        blocked = np.zeros(dist_stop.shape, bool)
+        near_b, near_i, near_n = np.nonzero(active[..., None] & (dist_stop < BOX_LOOKAHEAD) & (dist_stop > -0.5))
+        if len(near_b):
+            box = _connector_occupied(section, station, k, p, dist_stop, active, rear, x, g, section_is_connector)
+            rows_b = near_b[:, None]
+            conflict = flat_conflict[rows_b, conflict_base[near_b, near_i, near_n][:, None] + np.maximum(box[near_b], 0)] > 0
+            blocked[near_b, near_i, near_n] = np.any(conflict & (box[near_b] >= 0), axis=-1)
+        must_stop = (light == Light.RED) | (yellow & (yellow_choice == 1)) | blocked
+        must_stop &= (dist_stop > -0.5) & np.isfinite(dist_stop)
+        gap_stop = np.where(must_stop, dist_stop, np.inf).min(-1)
+
+        dist_cw = x["cw_entry"] - (p + front)[..., None]
+        gap_cw = np.where(occupied[:, None, :] & (dist_cw > -0.5), dist_cw, np.inf).min(-1)
+
+
+        # IDM with the driver's lag and jerk limit.
+        cap_position = np.clip(p / CAP_SPACING, 0.0, QP - 1.001)
+        cap_index = cap_position.astype(np.int64)
+        cap_frac = cap_position - cap_index
+        cap = g.agent(x["cap"], cap_index) * (1 - cap_frac) + g.agent(x["cap"], cap_index + 1) * cap_frac
+        desired = np.maximum(cap * wander[:, :, min(t, wander.shape[-1] - 1)], 0.5)
+        free = 1.0 - (v / desired) ** 4
+        interaction = _idm_terms(v, lead_v, lead_gap, x["min_gap"], x["time_headway"], sqrt_ab)
+        # Fixed obstacles (stop line, occupied crosswalk, lane end): IDM, but never braking harder than 1.2x the
+        # constant deceleration that stops 1 m short (IDM's headway term over-brakes for them). At a standstill
+        # that bound is 0, which holds the vehicle where it is.
+        obstacle_gap = np.minimum(np.minimum(gap_stop, gap_cw), gap_deadline)
+        obstacle_accel = x["max_accel"] * (free - _idm_terms(v, 0.0, obstacle_gap, x["min_gap"], x["time_headway"], sqrt_ab))
+        stopping_accel = -1.2 * v**2 / (2 * np.maximum(obstacle_gap - 1.0, 0.05))
+        obstacle_accel = np.maximum(obstacle_accel, stopping_accel)
+        if announce.any() or (yield_to >= 0).any():
+            # Courtesy: a vehicle behind a driver claiming its lane slows for it as for a leader. It starts to yield
+            # only if that needs no more than its comfortable deceleration (decided at 5 Hz with the leader
+            # search), then keeps yielding to that driver until it stops claiming (it has started its lane change,
+            # which the leader search then covers).
+            if full_search:
+                announce_index = section * NSLOT + np.clip(slot + forced_direction, 0, NSLOT - 1)
+                claim_d = (g.scene(slot_offset, announce_index) + x["bias"]).astype(f32)
+                claim_lo = np.where(announce, np.minimum(lo, claim_d - width32), lo)[:, None, :]
+                claim_hi = np.where(announce, np.maximum(hi, claim_d + width32), hi)[:, None, :]
+                claims = announce[:, None, :] & (claim_lo < hi_ij) & (claim_hi > lo_ij) & ahead & not_self
+                claim_gaps = np.where(claims, gap_ij, np.inf)
+                claimant, claim_gap = g.nearest(claim_gaps)
+                claim_gap = claim_gap.astype(np.float64)
+                yield_gap = g.agent(claim_gaps, np.maximum(yield_to, 0)).astype(np.float64)
+            else:
+                claimant, claim_gap = np.maximum(yield_to, 0), np.full(yield_to.shape, np.inf)  # no new yields
+                yield_gap = np.where(g.scene(announce, np.maximum(yield_to, 0)), gap_to(np.maximum(yield_to, 0)), np.inf)
+            term = _idm_terms(v, g.scene(v, claimant), claim_gap, x["min_gap"], x["time_headway"], sqrt_ab)
+            comfortable = x["max_accel"] * (free - term) > -x["comfortable_decel"]
+            courtesy = _idm_terms(v, g.scene(v, np.maximum(yield_to, 0)), yield_gap, x["min_gap"], x["time_headway"], sqrt_ab)
+            # Keep yielding while it still claims and costs at most 1.5x the comfortable deceleration.
+            bearable = x["max_accel"] * (free - courtesy) > -1.5 * x["comfortable_decel"]
+            keep = (yield_to >= 0) & np.isfinite(yield_gap) & bearable
+            start_yield = ~keep & comfortable & np.isfinite(claim_gap)
+            yield_to = np.where(keep, yield_to, np.where(start_yield, claimant, -1))
+            courtesy = np.where(start_yield, term, courtesy)
+            interaction = np.maximum(interaction, np.where(yield_to >= 0, courtesy, 0.0))
+        a_idm = np.minimum(x["max_accel"] * (free - interaction), obstacle_accel)
+        a_idm = np.clip(a_idm, -EMERGENCY_DECEL, x["max_accel"])
+        # Braking beyond comfortable skips the lag and builds up at FIRM_JERK; real emergencies at EMERGENCY_JERK.
+        firm = a_idm < -x["comfortable_decel"]
+        emergency = a_idm < -(x["comfortable_decel"] + 2.0)
+        lagged = a + (a_idm - a) * DT / (x["accel_time_constant"] + DT)
+        a_target = np.where(firm, a_idm, lagged)
+        down = np.where(emergency, EMERGENCY_JERK, np.where(firm, np.maximum(FIRM_JERK, x["max_jerk"]), x["max_jerk"])) * DT
+        a_new = a + np.clip(a_target - a, -down, x["max_jerk"] * DT)
+        a_new = np.maximum(a_new, -v / DT)  # a stopped vehicle does not roll back
+
+        # Lane changes: mandatory, scripted intent, or overtaking; directions alternate by step so two vehicles
+        # never start into the same gap from both sides at once.
+        want = forced_direction
+        desired_lane = (x["desire_slot"] >= 0) & (t >= x["desire_step"]) & (k == 0) & (slot != x["desire_slot"])
+        want = np.where((want == 0) & desired_lane, np.sign(x["desire_slot"] - slot), want)
+        # Overtake only in moving traffic and where the route does not need this lane (not in a turn queue).
+        overtaking = (want == 0) & (lead_gap < 40.0) & (lead_v < desired - x["overtake_speed_gain"]) & (slot > 0)
+        overtaking &= (v > MIN_OVERTAKE_SPEED) & (lead_v > MIN_OVERTAKE_SPEED / 2) & (exit_slot < 0)
+        want = np.where(overtaking, -1, want)
+        # Decisions at 5 Hz, leftward and rightward on alternate decision steps.
+        want = np.where(want < 0, want * (t % 4 == 0), want * (t % 4 == 2))
+        target = slot + want
+        target_index = section * NSLOT + np.clip(target, 0, NSLOT - 1)
+        lc_length = np.clip(v * x["lane_change_time"], MIN_LANE_CHANGE_LENGTH, 80.0)
+        # A forced change may be short (sharp at low speed) and end a few metres past the lane's end.
+        room = deadline - station + np.where(lane_ends, 5.0, -4.0)
+        forced_length = np.clip(np.minimum(lc_length, room), min_forced_length, 80.0)
+        lc_length = np.where(np.isfinite(deadline), forced_length, lc_length)
+        feasible = active & ~lc_active & (want != 0) & (v > 1.0) & ~is_cyclist
+        if feasible.any():
+            num_slots = g.scene(x["num_slots"], section)
+            feasible &= (
+                (g.scene(section_is_road, section) > 0)
+                & (target >= 0) & (target < num_slots)
+            & (lc_length >= MIN_LANE_CHANGE_TIME * v)
+                & ((v > MIN_OVERTAKE_SPEED) | wrong_slot | lane_ends)
+                & (g.scene(slot_start, target_index) <= station)
+                & (g.scene(slot_end, target_index) >= station + lc_length)
+                & (station + lc_length < exit_station - 3.0)
+            )
+        if feasible.any():
+            d_target = g.scene(slot_offset, target_index) + x["bias"]
+            t_d = d_target.astype(f32)[:, :, None]
+            in_target = same_section & active[:, None, :] & not_self & (hi_j > t_d - hw_i) & (lo_j < t_d + hw_i)
+            in_target &= feasible[:, :, None]
+            ds = station32[:, None, :] - station32[:, :, None]
+            ahead_gap = np.where(in_target & (ds > 0), ds - front_i - rear_j, np.inf)
+            behind_gap = np.where(in_target & (ds <= 0), -ds - rear_i - front_j, np.inf)
+            new_leader, new_lead_gap = g.nearest(ahead_gap)
+            new_follower, new_follow_gap = g.nearest(behind_gap)
+            new_lead_gap, new_follow_gap = new_lead_gap.astype(np.float64), new_follow_gap.astype(np.float64)
+            new_lead_v, follower_v = g.scene(v, new_leader), g.scene(v, new_follower)
+            # MOBIL's safety criterion: neither the changer (behind its new leader) nor its new follower would
+            # have to brake harder than a share of its comfortable deceleration. A forced change may ask more of
+            # the follower (most when the lane is about to end), never more than comfortable of the changer.
+            forced = wrong_slot | lane_ends
+            share = np.where(forced, np.where(deadline - station < 40.0, 1.5, 1.0), 0.5)
+            self_share = np.where(forced, 1.0, 0.5)
+            self_accel = x["max_accel"] * (
+                1.0 - (v / desired) ** 4 - _idm_terms(v, new_lead_v, new_lead_gap, x["min_gap"], x["time_headway"], sqrt_ab)
+            )
+            follower = {name: g.scene(x[name], new_follower) for name in ("max_accel", "min_gap", "time_headway")}
+            follower_decel = g.scene(x["comfortable_decel"], new_follower)
+            follower_free = 1.0 - (follower_v / g.scene(desired, new_follower)) ** 4
+            follower_accel = follower["max_accel"] * (
+                follower_free - _idm_terms(follower_v, v, new_follow_gap, follower["min_gap"], follower["time_headway"],
+                                           np.sqrt(follower["max_accel"] * follower_decel))
+            )
+            safe = (self_accel > -self_share * x["comfortable_decel"]) & (new_lead_gap > 1.0)
+            safe &= (follower_accel > -share * follower_decel) & (new_follow_gap > 1.0)
+            worthwhile = ~overtaking | (new_lead_gap > lead_gap + 15.0) | (new_lead_v > lead_v + 2.0)
+            start = feasible & safe & worthwhile
+            lc_active |= start
+            lc_from = np.where(start, d, lc_from)
+            lc_to = np.where(start, d_target, lc_to)
+            lc_s0 = np.where(start, station, lc_s0)
+            lc_len = np.where(start, lc_length, lc_len)
+            lc_slot = np.where(start, target, lc_slot)
+
+        # Pedestrians: walk, waiting at the kerb until they have committed to cross.
+        kerb_gap = np.where(has_cw & ~committed, x["ped_cw_entry"] - ped_p - 0.35, np.inf)
+        ped_interaction = _idm_terms(ped_v, 0.0, kerb_gap, 0.3, 0.5, np.sqrt(PEDESTRIAN_ACCEL * PEDESTRIAN_DECEL))
+        ped_a = PEDESTRIAN_ACCEL * (1.0 - (ped_v / x["ped_speed"]) ** 4 - ped_interaction)
+        ped_a = np.maximum(np.clip(ped_a, -3.0, PEDESTRIAN_ACCEL), -ped_v / DT)
+
+        # Integrate (constant acceleration over the step), retire finished routes, admit arrivals.
+        p = np.where(active, p + v * DT + 0.5 * a_new * DT**2, p)
+        v = np.where(active, np.maximum(v + a_new * DT, 0.0), v)
+        a = np.where(active, a_new, 0.0)
+        finished_route = active & (p >= x["path_length"])
+        done |= finished_route
+        active &= ~finished_route
+        ped_p = np.where(ped_active, ped_p + ped_v * DT + 0.5 * ped_a * DT**2, ped_p)
+        ped_v = np.where(ped_active, np.maximum(ped_v + ped_a * DT, 0.0), ped_v)
+        ped_active &= ped_p < x["ped_path_length"]
+
+        queue_ok = (x["queue_prev"] < 0) | g.scene(ever_active, np.maximum(x["queue_prev"], 0))
+        arriving = x["exists"] & ~active & ~done & (x["spawn_step"] <= t + 1) & queue_ok & full_search
+        if arriving.any():
+            # Like the leader search, but a road user level with the entry also blocks it (no tie-break).
+            _, entry_gap = g.nearest(np.where(lateral & (p_ij >= p_i), gap_ij, np.inf))
+            arriving &= entry_gap > 8.0 + 1.5 * x["speed0"]
+        if arriving.any():
+            active |= arriving
+            ever_active |= arriving
+            p = np.where(arriving, 0.0, p)
+            v = np.where(arriving, np.minimum(x["speed0"], lead_v + 3.0), v)
+            a = np.where(arriving, 0.0, a)
+            slot = np.where(arriving, x["route_slot"][..., 0], slot)
+            k_prev = np.where(arriving, 0, k_prev)
+    return records

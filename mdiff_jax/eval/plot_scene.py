@@ -1,0 +1,186 @@
+"""Drawing one scene (a Diffusion Planner npz, optionally with ``sim_*`` / ``meta_*`` keys) in the ego frame."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; no display needed
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+
+from mdiff_jax.data.synthetic.drivers import STYLE_NAMES  # noqa: E402
+from mdiff_jax.data.synthetic.roads import Maneuver, RoadType  # noqa: E402
+from mdiff_jax.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH  # noqa: E402
+
+LIGHT_COLORS = ("#2ca02c", "#f2b701", "#d62728", "#9e9e9e")  # green, yellow, red, unknown
+AGENT_COLORS = ("#1f77b4", "#9467bd", "#17becf")  # vehicle, pedestrian, bicycle
+STATIC_COLORS = ("#8c564b", "#7f7f7f", "#ff7f0e", "#bcbd22")  # czone sign, barrier, cone, generic
+EGO_COLOR = "#e4572e"
+ROAD_COLOR = "#eceff1"
+ROUTE_COLOR = "#cfe3ff"
+
+
+def _box(x, y, cos, sin, width, length):
+    """Corners [4, 2] of an oriented box centred at (x, y)."""
+    forward = np.array([cos, sin]) * length / 2
+    left = np.array([-sin, cos]) * width / 2
+    centre = np.array([x, y])
+    return np.array([centre + forward + left, centre - forward + left, centre - forward - left, centre + forward - left])
+
+
+def _valid_rows(array: np.ndarray) -> np.ndarray:
+    return np.any(array.reshape(array.shape[0], -1) != 0, axis=1)
+
+
+def _lane_polygons(lanes: np.ndarray) -> list[np.ndarray]:
+    """Lane surfaces (left boundary then right boundary reversed) from [L, P, 12] lane features."""
+    centre = lanes[..., 0:2]
+    left, right = centre + lanes[..., 4:6], centre + lanes[..., 6:8]
+    return [np.concatenate([l, r[::-1]]) for l, r in zip(left, right)]
+
+
+def _meta_title(scene: Mapping[str, np.ndarray]) -> str:
+    parts = []
+    if "meta_road_type" in scene:
+        parts.append(RoadType(int(scene["meta_road_type"])).name.lower())
+    if "meta_ego_maneuver" in scene:
+        parts.append(Maneuver(int(scene["meta_ego_maneuver"])).name.lower().replace("_", " "))
+    if "meta_style" in scene:
+        style = STYLE_NAMES[int(scene["meta_style"])]
+        ratio = float(scene.get("meta_desired_speed_ratio", np.nan))
+        parts.append(f"{style} driver ({ratio:.2f}x limit)")
+    speed = float(np.hypot(*scene["ego_current_state"][4:6]))
+    parts.append(f"ego {speed:.1f} m/s")
+    return " | ".join(parts)
+
+
+def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, title: str | None = None):
+    """Draws a scene in the ego frame and returns the matplotlib Axes.
+
+    Layers: lane surfaces and boundaries (route lanes tinted), lane centre lines coloured by traffic light where a
+    light is known, speed limits, crosswalks / intersection (if ``sim_*`` keys are present), static objects,
+    neighbours (box at the current step, fading history, dashed future), the ego box and its expert future coloured
+    by time.
+
+    Args:
+      scene: scene arrays (at least the Diffusion Planner keys).
+      ax: Axes to draw on (a new figure if None).
+      radius: half-width of the view around the ego (metres); the view extends further ahead than behind.
+      title: figure title (default: road type, manoeuvre, style and speed from the ``meta_*`` keys).
+    """
+    if ax is None:
+        _, ax = plt.subplots(figsize=(11, 7), dpi=110)
+    ax.set_facecolor("#fafafa")
+
+    # Map: lane surfaces, then the route tint, then boundaries and centre lines.
+    lanes = scene["lanes"][_valid_rows(scene["lanes"][..., :8])]
+    route = scene["route_lanes"][_valid_rows(scene["route_lanes"][..., :8])]
+    ax.add_collection(PolyCollection(_lane_polygons(lanes), facecolors=ROAD_COLOR, edgecolors="none", zorder=0))
+    ax.add_collection(PolyCollection(_lane_polygons(route), facecolors=ROUTE_COLOR, edgecolors="none", zorder=1))
+    if "sim_intersection_polygon" in scene and scene["sim_intersection_valid"].any():
+        polygon = scene["sim_intersection_polygon"][0][scene["sim_intersection_valid"][0]]
+        ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="#e3e6e8", edgecolor="#b0b7bc", lw=0.6, zorder=0.5))
+    if "sim_crosswalk_polygon" in scene:
+        for polygon, ok in zip(scene["sim_crosswalk_polygon"], scene["sim_crosswalk_valid"]):
+            if ok:
+                ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="white", edgecolor="#90a4ae", hatch="////", lw=0.5, zorder=1.5))
+    boundaries = [lane[:, 0:2] + lane[:, 4:6] for lane in lanes] + [lane[:, 0:2] + lane[:, 6:8] for lane in lanes]
+    ax.add_collection(LineCollection(boundaries, colors="#90a4ae", linewidths=0.7, zorder=2))
+    light = np.argmax(lanes[:, 0, 8:12], axis=-1)
+    centre_colors = [LIGHT_COLORS[k] if k < 3 else "#c5ccd1" for k in light]
+    centre_widths = [2.2 if k < 3 else 0.6 for k in light]
+    ax.add_collection(LineCollection([lane[:, 0:2] for lane in lanes], colors=centre_colors, linewidths=centre_widths,
+                                     linestyles=[(0, (4, 3)) if k == 3 else "solid" for k in light], zorder=2.5))
+    for lane, k in zip(lanes, light):
+        if k < 3:  # the stop line of a signalised connector
+            ax.plot(*lane[0, 0:2], "s", ms=5, color=LIGHT_COLORS[k], mec="k", mew=0.4, zorder=6)
+    limits = scene["lanes_speed_limit"][: len(lanes), 0]
+    known = scene["lanes_has_speed_limit"][: len(lanes), 0]
+    ego_path = np.concatenate([np.zeros((1, 2)), scene["ego_agent_future"][:, :2]])
+    shown = []
+    for lane, limit, has in zip(lanes, limits, known):
+        mid = lane[len(lane) // 2, 0:2]
+        outside = mid[0] < -0.5 * radius or mid[0] > 1.5 * radius or abs(mid[1]) > radius
+        crowded = any(np.linalg.norm(mid - s) < 18.0 for s in shown)
+        if outside or crowded or np.min(np.linalg.norm(ego_path - mid, axis=1)) < 4.0:  # keep the expert path clear
+            continue
+        shown.append(mid)
+        text = f"{limit * 3.6:.0f}" if has else "?"
+        ax.text(*mid, text, fontsize=6.5, ha="center", va="center", zorder=7, color="#37474f",
+                bbox=dict(boxstyle="circle,pad=0.25", fc="white", ec="#d62728" if has else "#9e9e9e", lw=1.0))
+
+    # Static objects.
+    for row in scene["static_objects"][_valid_rows(scene["static_objects"])]:
+        kind = int(np.argmax(row[6:10]))
+        ax.add_patch(plt.Polygon(_box(*row[:6]), closed=True, facecolor=STATIC_COLORS[kind], edgecolor="k", lw=0.4, zorder=4))
+
+    # Neighbours: history fading in, box now, dashed future.
+    past, future = scene["neighbor_agents_past"], scene["neighbor_agents_future"]
+    for n in np.flatnonzero(_valid_rows(past)):
+        track, kind = past[n], int(np.argmax(past[n, -1, 8:11]))
+        color = AGENT_COLORS[kind]
+        fut = future[n][np.any(future[n] != 0, axis=-1)]
+        if len(fut):
+            ax.plot(fut[:, 0], fut[:, 1], "--", color=color, lw=0.9, alpha=0.7, zorder=3)
+        ax.add_collection(LineCollection([track[:, :2]], colors=color, linewidths=2.0, alpha=0.35, zorder=3))
+        now = track[-1]
+        moving = np.hypot(now[4], now[5]) > 0.2
+        ax.add_patch(plt.Polygon(_box(now[0], now[1], now[2], now[3], now[6], now[7]), closed=True, facecolor=color,
+                                 edgecolor="k", lw=0.5, alpha=0.9 if moving else 0.55, zorder=5))
+        if kind == 1:  # pedestrians are tiny at this scale: mark them
+            ax.plot(now[0], now[1], "o", ms=4.5, color=color, mec="k", mew=0.5, zorder=5.6)
+        if moving:
+            ax.arrow(now[0], now[1], now[2] * 0.35 * now[7], now[3] * 0.35 * now[7], width=0.05, head_width=0.5,
+                     color="white", zorder=5.5, length_includes_head=True)
+
+    # The ego and its expert future.
+    ego_future = scene["ego_agent_future"]
+    times = np.arange(1, len(ego_future) + 1) * 0.1
+    points = ax.scatter(ego_future[:, 0], ego_future[:, 1], c=times, cmap="plasma", s=6, zorder=8)
+    plt.colorbar(points, ax=ax, fraction=0.035, pad=0.02, label="expert future time (s)")
+    width, length = scene.get("sim_ego_size", (EGO_WIDTH, EGO_LENGTH))  # scenes without sim_ keys: nuPlan's ego
+    offset = float(scene.get("sim_ego_rear_axle_to_center", EGO_REAR_AXLE_TO_CENTER))
+    ax.add_patch(plt.Polygon(_box(offset, 0.0, 1.0, 0.0, width, length), closed=True, facecolor=EGO_COLOR, edgecolor="k",
+                             lw=0.8, zorder=9))
+    ax.arrow(0.0, 0.0, 3.5, 0.0, width=0.08, head_width=0.7, color="white", zorder=9.5, length_includes_head=True)
+
+    # The view: from a little behind the ego to well ahead, and as wide as the lanes in it (at least +-25 m).
+    x_lo, x_hi = -0.5 * radius, 1.5 * radius
+    in_view = [lane[(lane[:, 0] > x_lo) & (lane[:, 0] < x_hi), 1] for lane in lanes]
+    lateral = np.concatenate([np.abs(y) for y in in_view] + [np.zeros(1)])
+    y_half = float(np.clip(lateral.max() + 6.0, 25.0, radius))
+    ax.set_xlim(x_lo, x_hi)
+    ax.set_ylim(-y_half, y_half)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, ego forward)")
+    ax.set_ylabel("y (m, left)")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.set_title(title if title is not None else _meta_title(scene), fontsize=10)
+    handles = [
+        plt.Line2D([], [], color=AGENT_COLORS[0], lw=6, label="vehicle"),
+        plt.Line2D([], [], color=AGENT_COLORS[1], lw=6, label="pedestrian"),
+        plt.Line2D([], [], color=AGENT_COLORS[2], lw=6, label="bicycle"),
+        plt.Line2D([], [], color=EGO_COLOR, lw=6, label="ego"),
+        plt.Line2D([], [], color=ROUTE_COLOR, lw=6, label="route lanes"),
+        plt.Line2D([], [], color=STATIC_COLORS[2], marker="s", lw=0, label="static object"),
+        plt.Line2D([], [], color=LIGHT_COLORS[0], lw=2, label="light green"),
+        plt.Line2D([], [], color=LIGHT_COLORS[1], lw=2, label="light yellow"),
+        plt.Line2D([], [], color=LIGHT_COLORS[2], lw=2, label="light red"),
+        plt.Line2D([], [], color="#37474f", marker="o", mfc="white", mec="#d62728", lw=0, label="limit km/h"),
+    ]
+    ax.legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.9, ncol=2)
+    return ax
+
+
+def save_scene_plot(scene: Mapping[str, np.ndarray], path, radius: float = 60.0, title: str | None = None) -> None:
+    """Draws a scene and writes it as an image file (format from the suffix)."""
+    fig, ax = plt.subplots(figsize=(11, 7), dpi=110)
+    draw_scene(scene, ax=ax, radius=radius, title=title)
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    fig.set_size_inches(11, float(np.clip(9.0 * (y1 - y0) / (x1 - x0) + 1.3, 4.5, 11.0)))  # fit the view's aspect
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,102 @@
+"""Labelled utterance files: JSON lines ``{"text": ..., "strategy": ...}``.
+
+Optional fields: ``"history"``, a list of earlier user turns (oldest first) for multi-turn examples; and
+``"no_preference": true`` for utterances that state no preference at all (greetings, thanks, bare destinations).
+Their strategy is still "base", but in a conversation they keep the previous decision, so the classifier learns
+them as the separate label "none".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+from collections.abc import Sequence
+
+from mdiff_jax.intent.decision import KNOWN_STRATEGIES, NO_PREFERENCE
+
+DATA_DIR = pathlib.Path(__file__).resolve().parent / "data"
+TRAIN_PATH = DATA_DIR / "intent_train.jsonl"
+HELDOUT_PATH = DATA_DIR / "intent_heldout.jsonl"
+# Used during development for error analysis and model selection (never trained on); see data/README.md.
+DEV_PATH = DATA_DIR / "intent_dev.jsonl"
+
+
+class DatasetError(ValueError):
+    """A labelled-utterance file has a malformed line; the message names the file and the line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelledUtterance:
+    """One labelled example.
+
+    Attributes:
+        text: the utterance.
+        strategy: the expected strategy name.
+        no_preference: the utterance states no preference at all (implies strategy "base").
+        line: 1-based line number in its file.
+        history: earlier user turns, oldest first.
+    """
+
+    text: str
+    strategy: str
+    no_preference: bool
+    line: int
+    history: tuple[str, ...] = ()
+
+    @property
+    def intent_label(self) -> str:
+        """The classifier's training label: the strategy, or "none" for a no-preference utterance."""
+        return NO_PREFERENCE if self.no_preference else self.strategy
+
+
+def load_labelled(
+    path: str | os.PathLike[str], strategies: Sequence[str] = KNOWN_STRATEGIES
+) -> list[LabelledUtterance]:
+    """Reads a JSON-lines file of labelled utterances; blank lines are skipped.
+
+    Args:
+        path: the file.
+        strategies: the strategy names a line may use.
+
+    Returns:
+        The examples in file order.
+
+    Raises:
+        FileNotFoundError: when the file does not exist.
+        DatasetError: for invalid JSON, a non-object line, a missing or non-string "text"/"strategy", an empty
+            text, an unknown strategy, a "history" that is not a list of non-empty strings, or a no-preference line
+            whose strategy is not "base".
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"No such labelled-utterance file: {path}")
+    examples = []
+    with path.open(encoding="utf-8") as handle:
+        for line_number, raw in enumerate(handle, start=1):
+            if not raw.strip():
+                continue
+            where = f"{path}:{line_number}"
+            try:
+                row = json.loads(raw)
+            except json.JSONDecodeError as error:
+                raise DatasetError(f"{where}: invalid JSON ({error.msg})") from error
+            if not isinstance(row, dict):
+                raise DatasetError(f"{where}: expected a JSON object, got {type(row).__name__}")
+            for key in ("text", "strategy"):
+                if not isinstance(row.get(key), str):
+                    raise DatasetError(f"{where}: missing or non-string field {key!r}")
+            if not row["text"].strip():
+                raise DatasetError(f"{where}: empty text")
+            if row["strategy"] not in strategies:
+                expected = tuple(strategies)
+                raise DatasetError(f"{where}: unknown strategy {row['strategy']!r}; expected one of {expected}")
+            no_preference = row.get("no_preference", False)
+            if not isinstance(no_preference, bool) or (no_preference and row["strategy"] != "base"):
+                raise DatasetError(f"{where}: 'no_preference' must be a boolean and only true for strategy 'base'")
+            history = row.get("history", [])
+            if not isinstance(history, list) or not all(isinstance(turn, str) and turn.strip() for turn in history):
+                raise DatasetError(f"{where}: 'history' must be a list of non-empty strings")
+            examples.append(LabelledUtterance(row["text"], row["strategy"], no_preference, line_number, tuple(history)))
+    return examples

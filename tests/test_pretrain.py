@@ -1,0 +1,125 @@
+"""experiments.pretrain end to end on a micro config: outputs, exact resume after SIGKILL, refusals, sharding."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import random_scene
+from mdiff_jax.data import io
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = "tests/configs/micro.py"
+
+
+def _micro_config():
+    sys.path.insert(0, str(ROOT))
+    from tests.configs.micro import get_config
+
+    return get_config()
+
+
+@pytest.fixture(scope="module")
+def micro_data(tmp_path_factory):
+    cfg = _micro_config().data
+    out = tmp_path_factory.mktemp("micro_data")
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        scene = random_scene(rng, cfg)
+        scene["ego_agent_future"][:, 0] = np.linspace(1, 8, cfg.future_len)  # a learnable, non-trivial target
+        io.save_scene(out / f"scene_{i:03d}.npz", scene, cfg)
+    return out
+
+
+def _command(workdir: Path, data: Path, *overrides: str) -> list[str]:
+    return [sys.executable, "-m", "experiments.pretrain", f"--config={CONFIG}", f"--workdir={workdir}",
+            f"--config.data.dir={data}", *overrides]
+
+
+def _run(workdir, data, *overrides, check=True):
+    result = subprocess.run(_command(workdir, data, *overrides), cwd=ROOT, capture_output=True, text=True,
+                            timeout=900, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    if check:
+        assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data):
+    straight = tmp_path / "straight"
+    _run(straight, micro_data)
+    summary = json.loads((straight / "summary.json").read_text())
+    for key in ("final_loss", "steps", "wall_s", "examples_per_sec", "ade_model", "ade_constant_velocity",
+                "params_sha256"):
+        assert key in summary, key
+    assert summary["steps"] == 6 and len(summary["params_sha256"]) == 64
+    records = [json.loads(line) for line in (straight / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6]
+    for key in ("loss", "ego_loss", "neighbor_loss", "grad_norm", "lr", "examples_per_sec"):
+        assert np.isfinite(records[-1][key]), key
+    assert sorted(int(p.name) for p in (straight / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4, 6]
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(_command(killed, micro_data), cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    deadline = time.time() + 600
+    while not (killed / "checkpoints" / "2").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "summary.json").exists(), "the run finished before it could be killed"
+    resumed = _run(killed, micro_data)
+    assert "resumed from" in resumed.stderr
+    after = json.loads((killed / "summary.json").read_text())
+    assert after["params_sha256"] == summary["params_sha256"]
+    steps = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4, 5, 6]
+
+
+def test_unknown_config_key_is_named(tmp_path, micro_data):
+    result = _run(tmp_path / "w", micro_data, "--config.train.num_stepz=3", check=False)
+    assert result.returncode != 0 and "num_stepz" in result.stderr
+
+
+def test_refuses_foreign_workdir_and_changed_model(tmp_path, micro_data):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    result = _run(foreign, micro_data, check=False)
+    assert result.returncode != 0 and "refusing to overwrite" in result.stderr
+    assert (foreign / "notes.txt").read_text() == "keep me"
+
+    run = tmp_path / "run"
+    _run(run, micro_data, "--config.train.num_steps=2")
+    result = _run(run, micro_data, "--config.train.num_steps=4", "--config.model.hidden_dim=16", check=False)
+    assert result.returncode != 0 and "model.hidden_dim" in result.stderr
+
+
+def test_corrupt_scene_stops_naming_the_file(tmp_path, micro_data):
+    data = tmp_path / "data"
+    data.mkdir()
+    for f in sorted(micro_data.glob("*.npz"))[:12]:
+        (data / f.name).write_bytes(f.read_bytes())
+    (data / "scene_003.npz").write_bytes(b"broken")
+    result = _run(tmp_path / "w", data, check=False)
+    assert result.returncode != 0 and "scene_003.npz" in result.stderr and "unreadable" in result.stderr
+
+
+def test_four_device_data_parallel_matches_one_device(tmp_path, micro_data):
+    one = _run(tmp_path / "one", micro_data, "--config.train.num_steps=3")
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    four = subprocess.run(_command(tmp_path / "four", micro_data, "--config.train.num_steps=3"), cwd=ROOT,
+                          capture_output=True, text=True, timeout=900, env=env)
+    assert four.returncode == 0, four.stderr[-3000:]
+    assert one.returncode == 0
+    assert json.loads((tmp_path / "four" / "summary.json").read_text())["num_devices"] == 4
+    losses = [[json.loads(line)["loss"] for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+              for name in ("one", "four")]
+    np.testing.assert_allclose(losses[1], losses[0], rtol=2e-4, atol=1e-5)
