@@ -1,0 +1,278 @@
+"""Building blocks shared by the encoder and the DiT decoder, with PyTorch / timm semantics.
+
+Every layer here reproduces the numerics of the module the reference Diffusion Planner uses
+(``ZhengYinan-AIR/Diffusion-Planner`` @ 5659e49), so that converted weights give the same outputs:
+
+* :class:`Linear` / :func:`linear` is ``torch.nn.Linear`` (kernel = weight.T), on the last or the leading axis;
+* :class:`LayerNorm` is ``torch.nn.LayerNorm`` (eps 1e-5, affine), not Flax's LayerNorm (eps 1e-6);
+* :class:`Mlp` is ``timm.layers.Mlp`` (fc1 -> GELU -> dropout -> fc2 -> dropout);
+* :class:`MultiHeadAttention` is ``torch.nn.MultiheadAttention(batch_first=True)`` with its packed q/k/v projection
+  and boolean ``key_padding_mask`` (True = ignore that key);
+* :class:`DropPath` is ``timm.layers.DropPath`` (per-sample residual-branch drop, survivors scaled by 1/(1-p)).
+
+Dropout convention for the whole model: modules take ``train: bool``; with ``train=True`` and a rate > 0 they draw
+from the ``'dropout'`` rng collection; with ``train=False`` they are the identity, so evaluation is deterministic and
+needs no rng (``shared/design/reference_architecture.md`` section 4).
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# PyTorch's nn.LayerNorm default; Flax's is 1e-6 (reference_architecture.md section 4).
+LAYER_NORM_EPS = 1e-5
+_INV_SQRT2 = float(np.float32(1.0 / np.sqrt(2.0)))
+
+# Module-level initialisers are the reference's generic ones (xavier-uniform Linear, zero bias, N(0, 0.02)
+# embeddings). The reference's per-layer exceptions (adaLN-Zero, N(0, 0.02) position / type / time layers) are
+# applied by `mdiff_jax.model.network.init_params`, which fills every parameter by rule in one place (and compiles
+# two random draws instead of one per parameter).
+xavier_uniform = nn.initializers.xavier_uniform()
+embedding_normal = nn.initializers.normal(stddev=0.02)
+zeros = nn.initializers.zeros
+
+
+class Linear(nn.Module):
+    """``torch.nn.Linear(in, features)`` acting on the last or on the leading axis of its input.
+
+    ``kernel`` [in, features] is the PyTorch weight transposed, ``bias`` [features]. With ``axis=0`` the layer maps
+    the leading axis (out[j, ...] = sum_i kernel[i, j] x[i, ...] + bias[j]): the token-mixing Mlps use it so that
+    activations laid out [tokens, ..., channels] never need a transpose.
+
+    Attributes:
+        features: Output width.
+        axis: -1 (last axis, the usual Dense) or 0 (leading axis).
+    """
+
+    features: int
+    axis: int = -1
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        axis = self.axis % x.ndim
+        if axis not in (0, x.ndim - 1):
+            raise ValueError(f"Linear maps the first or the last axis, got axis {self.axis} of a {x.ndim}-d input")
+        kernel = self.param("kernel", xavier_uniform, (x.shape[axis], self.features))
+        bias = self.param("bias", zeros, (self.features,))
+        if axis == x.ndim - 1:
+            return x @ kernel + bias
+        return jnp.tensordot(kernel, x, axes=([0], [0])) + bias.reshape((-1,) + (1,) * (x.ndim - 1))
+
+
+def linear(features: int, *, name: Optional[str] = None) -> Linear:
+    """A last-axis :class:`Linear` (``torch.nn.Linear``), named after the PyTorch attribute (see ``mdiff_jax.convert``)."""
+    return Linear(features, name=name)
+
+
+class LayerNorm(nn.Module):
+    """``torch.nn.LayerNorm(d)`` over the last axis: eps 1e-5, learnable ``scale`` (init 1) and ``bias`` (init 0).
+
+    Two-pass statistics, mean then the mean square of the centred input, as PyTorch. The means are written as
+    products with a 1/d vector: XLA:CPU splits every ``reduce`` into a reduce-window + reduce pair, so a LayerNorm
+    built on reductions costs about seven kernels, on products about four (the DiT has 15 LayerNorms per call).
+    """
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        d = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (d,))
+        bias = self.param("bias", zeros, (d,))
+        mean_vector = jnp.full((d, 1), 1.0 / d, x.dtype)
+        centred = x - x @ mean_vector
+        variance = (centred * centred) @ mean_vector
+        return centred * jax.lax.rsqrt(variance + LAYER_NORM_EPS) * scale + bias
+
+
+def layer_norm(*, name: Optional[str] = None) -> LayerNorm:
+    """A :class:`LayerNorm` named after the PyTorch attribute."""
+    return LayerNorm(name=name)
+
+
+def gelu(x: jax.Array, *, approximate: bool) -> jax.Array:
+    """``nn.GELU()`` (``approximate=False``, erf form) or ``nn.GELU(approximate='tanh')``.
+
+    ``jax.nn.gelu`` defaults to the tanh form, so callers always state which one they mean: the reference uses the
+    exact form in every timm Mlp of the encoder, mixers, route encoder and ``preproj``, and the tanh form in the DiT
+    ``mlp1``, ``mlp2`` and ``final_layer.proj``.
+
+    The exact form is written as PyTorch computes it, x * 0.5 * (1 + erf(x / sqrt 2)). ``jax.nn.gelu`` uses erfc,
+    whose branchy XLA lowering is ~2x slower on CPU and, fused into a reduction, ~4x (|difference| < 1.1e-6).
+    """
+    if approximate:
+        return jax.nn.gelu(x, approximate=True)
+    return x * 0.5 * (1.0 + jax.lax.erf(x * _INV_SQRT2))
+
+
+def mean_over_axis(x: jax.Array, axis: int) -> jax.Array:
+    """``jnp.mean(x, axis)`` written as a contraction with a constant 1/n vector.
+
+    Same value (a sum of the same terms); on XLA:CPU the contraction is a matrix-vector product, whereas a reduce
+    fused with its GELU / matmul producers into one library fusion ran ~30 % slower for the mixer pooling.
+    """
+    axis = axis % x.ndim
+    n = x.shape[axis]
+    return jnp.tensordot(x, jnp.full((n,), 1.0 / n, x.dtype), axes=([axis], [0]))
+
+
+class Mlp(nn.Module):
+    """``timm.layers.Mlp``: fc1 -> GELU -> Dropout(p) -> fc2 -> Dropout(p), acting on the last (or leading) axis.
+
+    Attributes:
+        hidden_features: Width of fc1.
+        out_features: Width of fc2.
+        approximate_gelu: False for exact (erf) GELU, True for the tanh approximation.
+        dropout_rate: timm's ``drop``, applied after the activation and again after fc2.
+        axis: The feature axis, -1 or 0 (see :class:`Linear`).
+    """
+
+    hidden_features: int
+    out_features: int
+    approximate_gelu: bool = False
+    dropout_rate: float = 0.0
+    axis: int = -1
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False, mean_axis: Optional[int] = None) -> jax.Array:
+        """Applies the Mlp; with ``mean_axis``, returns the mean of the output over that axis.
+
+        The mean is taken before fc2 when no dropout follows it (fc2 is affine, so mean(fc2(h)) = fc2(mean(h)) up to
+        float rounding); that skips fc2 for all but one row, e.g. the last Mixer block before the token pooling.
+        """
+        x = Linear(self.hidden_features, self.axis, name="fc1")(x)
+        x = gelu(x, approximate=self.approximate_gelu)
+        x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
+        fc2 = Linear(self.out_features, self.axis, name="fc2")
+        if mean_axis is not None and not (train and self.dropout_rate > 0.0):
+            return fc2(mean_over_axis(x, mean_axis))
+        x = nn.Dropout(self.dropout_rate, deterministic=not train)(fc2(x))
+        return x if mean_axis is None else mean_over_axis(x, mean_axis)
+
+
+class DropPath(nn.Module):
+    """``timm.layers.DropPath``: zero a whole residual branch per sample with probability ``rate``.
+
+    Survivors are scaled by 1/(1 - rate). The mask has one entry per leading (batch) index and broadcasts over the
+    remaining axes.
+    """
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        if not train or self.rate == 0.0:
+            return x
+        keep_prob = 1.0 - self.rate
+        mask_shape = (x.shape[0],) + (1,) * (x.ndim - 1)
+        keep = jax.random.bernoulli(self.make_rng("dropout"), keep_prob, mask_shape)
+        return x * (keep.astype(x.dtype) / keep_prob)
+
+
+def packed_in_proj_init(embed_dim: int):
+    """PyTorch's MHA init: one xavier-uniform draw over the packed [3D, D] ``in_proj_weight`` (bound sqrt(6 / 4D)),
+    whichever part of it a kernel holds."""
+    bound = (6.0 / (4 * embed_dim)) ** 0.5
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+class MultiHeadAttention(nn.Module):
+    """``torch.nn.MultiheadAttention(embed_dim, num_heads, dropout, batch_first=True)``.
+
+    PyTorch packs the q, k and v projections into ``in_proj_weight`` [3D, D] (rows q; k; v) and ``in_proj_bias``.
+    Here the query part and the key/value part are separate parameters, ``q_kernel`` [D, D] = rows [0:D] transposed
+    and ``kv_kernel`` [D, 2D] = rows [D:3D] transposed (biases alike), because every caller projects queries and
+    keys/values from different tensors or at different times: the fusion encoder's query is LN(x) while its keys and
+    values are x, and the DiT cross-attention projects the encoder tokens once per plan. Slicing a packed kernel
+    inside every call would copy weights each time. ``mdiff_jax.convert`` splits / re-packs.
+
+    Scores are scaled by 1/sqrt(D / num_heads); dropout acts on the softmax weights. Projected tensors are head-major:
+    queries and values [B, H, L, hd], keys transposed [B, H, hd, L], so that a precomputed context is stored in the
+    layout the score matmul reads (no per-call transpose).
+
+    Attributes:
+        embed_dim: D.
+        num_heads: Number of heads; D must be divisible by it.
+        dropout_rate: Attention-weight dropout (training only).
+    """
+
+    embed_dim: int
+    num_heads: int
+    dropout_rate: float = 0.0
+
+    def setup(self):
+        if self.embed_dim % self.num_heads:
+            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
+        d = self.embed_dim
+        self.q_kernel = self.param("q_kernel", packed_in_proj_init(d), (d, d))
+        self.q_bias = self.param("q_bias", zeros, (d,))
+        self.kv_kernel = self.param("kv_kernel", packed_in_proj_init(d), (d, 2 * d))
+        self.kv_bias = self.param("kv_bias", zeros, (2 * d,))
+        self.out_proj = linear(d)
+        self.attention_dropout = nn.Dropout(self.dropout_rate)
+
+    @property
+    def head_dim(self) -> int:
+        return self.embed_dim // self.num_heads
+
+    def _heads(self, x: jax.Array) -> jax.Array:
+        """[B, L, D] -> [B, H, L, hd]."""
+        return jnp.swapaxes(x.reshape(x.shape[:-1] + (self.num_heads, self.head_dim)), -2, -3)
+
+    def project_query(self, x: jax.Array) -> jax.Array:
+        """Scaled queries [B, H, L, hd] of x [B, L, D] (PyTorch scales q by 1/sqrt(hd) before the product)."""
+        return self._heads(x @ self.q_kernel + self.q_bias) * (self.head_dim**-0.5)
+
+    def project_key_value(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(keys [B, H, hd, L], values [B, H, L, hd]) of a context x [B, L, D], with one [D, 2D] matmul."""
+        kv = x @ self.kv_kernel + self.kv_bias
+        d = self.embed_dim
+        return jnp.swapaxes(self._heads(kv[..., :d]), -1, -2), self._heads(kv[..., d:])
+
+    def attend(
+        self,
+        query: jax.Array,
+        keys: jax.Array,
+        values: jax.Array,
+        key_padding_mask: Optional[jax.Array] = None,
+        train: bool = False,
+    ) -> jax.Array:
+        """Softmax attention of projected heads, then ``out_proj``.
+
+        Args:
+            query: [B, H, Lq, hd] from :meth:`project_query`.
+            keys: [B, H, hd, Lk] and values [B, H, Lk, hd] from :meth:`project_key_value`.
+            key_padding_mask: Optional [B, Lk] bool, PyTorch polarity: True = this key is padding and gets zero
+                weight. A query row whose keys are all masked gives NaN in PyTorch; here it gives uniform weights,
+                and the callers keep the reference rules (fusion token 0, DiT ego token always valid) anyway.
+            train: Apply attention dropout (rng 'dropout').
+
+        Returns:
+            [B, Lq, D].
+        """
+        scores = query @ keys
+        if key_padding_mask is not None:
+            # A finite minimum instead of -inf: exp() still underflows to exactly 0 for masked keys.
+            scores = jnp.where(key_padding_mask[:, None, None, :], jnp.finfo(scores.dtype).min, scores)
+        weights = jax.nn.softmax(scores, axis=-1)
+        weights = self.attention_dropout(weights, deterministic=not train)
+        out = jnp.swapaxes(weights @ values, -2, -3)  # [B, Lq, H, hd]
+        return self.out_proj(out.reshape(out.shape[:-2] + (self.embed_dim,)))
+
+    def __call__(
+        self,
+        query: jax.Array,
+        key_value: Optional[jax.Array] = None,
+        key_padding_mask: Optional[jax.Array] = None,
+        train: bool = False,
+    ) -> jax.Array:
+        """``attn(query, key_value, key_value, key_padding_mask=...)[0]``; self-attention when ``key_value`` is None."""
+        keys, values = self.project_key_value(query if key_value is None else key_value)
+        return self.attend(self.project_query(query), keys, values, key_padding_mask, train)
