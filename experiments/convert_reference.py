@@ -1,62 +1,42 @@
-r"""Converts reference Diffusion Planner weights (PyTorch) to this project's parameter tree.
+r"""Converts reference Diffusion Planner weights (PyTorch) into a run directory of this project.
 
-Examples::
+    python -m experiments.convert_reference --state_dict=diffusion_planner.npz \
+        --config=experiments/configs/paper.py --workdir=runs/reference
 
-    python -m experiments.convert_reference --checkpoint=model_epoch_500.pth --output=runs/reference/params.npz
-    python -m experiments.convert_reference --checkpoint=../shared/reference_parity/A/params.npz \
-        --output=/tmp/fixture_params.npz --config.model.hidden_dim=64 --config.model.encoder_depth=2 \
-        --config.model.decoder_depth=2 --config.model.num_heads=4
-
-The checkpoint may be a ``.pth`` / ``.pt`` (needs torch; a training checkpoint's ``ema_state_dict`` is preferred over
-``model``, a DDP ``module.`` prefix is stripped) or an ``.npz`` of state_dict arrays. The reference ``final_layer`` is
-copied into every head of ``config.model.strategies``. The model sizes in ``--config.model.*`` must be the ones the
-checkpoint was trained with; a mismatch stops with the offending key and shapes.
-
-Output (for now): one ``.npz`` with the parameters under ``/``-joined tree paths (``encoder/pos_emb/kernel``, ...)
-and the config as JSON under ``__config__``.
+The state dict is an ``.npz`` of numpy arrays keyed by their PyTorch names, or a ``.pth``/``.pt`` checkpoint where
+torch is installed (its ``ema_state_dict`` is preferred over ``model``; a DDP ``module.`` prefix is stripped). The
+reference ``final_layer`` is copied into every head of ``config.model.strategies``. The model sizes in the config
+must be the checkpoint's; a mismatch stops naming the key and both shapes. The workdir gets ``config.json`` and
+``checkpoints/0`` (the pre-training layout), which ``experiments.evaluate``, ``transfer_heads`` and ``grpo`` load.
 """
 
 from __future__ import annotations
 
 import json
-import os
 
-import numpy as np
 from absl import app, flags
-from flax import traverse_util
 from ml_collections import config_flags
 
-from mdiff_jax.config import get_base_config
 from mdiff_jax.convert import load_reference_params
 from mdiff_jax.model import network
+from mdiff_jax.training.console import quiet_libraries
+from mdiff_jax.training.run_dir import write_params_run
 
-_CONFIG = config_flags.DEFINE_config_dict("config", get_base_config(), "model / data config of the checkpoint")
-_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "reference weights: .pth / .pt / .ckpt or state_dict .npz")
-_OUTPUT = flags.DEFINE_string("output", None, "output .npz")
-flags.mark_flags_as_required(["checkpoint", "output"])
-
-CONFIG_KEY = "__config__"
-
-
-def write_converted(path: str, params, config) -> None:
-    """Writes converted parameters and their config to one npz (the only place that knows the output layout)."""
-    arrays = {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(params).items()}
-    arrays[CONFIG_KEY] = np.asarray(config.to_json())
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    np.savez(path, **arrays)
+_CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "config of the checkpoint")
+_STATE_DICT = flags.DEFINE_string("state_dict", None, "reference weights: state_dict .npz, or .pth / .pt")
+_WORKDIR = flags.DEFINE_string("workdir", None, "run directory to create")
+flags.mark_flags_as_required(["state_dict", "workdir"])
 
 
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+    quiet_libraries()
     config = _CONFIG.value
-    params = load_reference_params(_CHECKPOINT.value, config)
-    write_converted(_OUTPUT.value, params, config)
-    print(json.dumps({
-        "output": _OUTPUT.value,
-        "num_params": network.count_params(params),
-        "heads": list(network.strategy_names(config)),
-    }))
+    params = load_reference_params(_STATE_DICT.value, config)
+    write_params_run(_WORKDIR.value, config, params)
+    print(json.dumps({"workdir": _WORKDIR.value, "num_params": network.count_params(params),
+                      "heads": list(network.strategy_names(config))}))
 
 
 if __name__ == "__main__":

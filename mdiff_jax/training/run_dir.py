@@ -1,0 +1,103 @@
+"""The run directory layout that every training experiment writes and every evaluation reads.
+
+``<workdir>/config.json`` (the ConfigDict as JSON) and ``<workdir>/checkpoints/<step>/state`` (orbax, see
+:mod:`mdiff_jax.training.checkpoint`) holding ``params``, ``ema_params``, ``opt_state``, ``step``, ``rng`` and
+``data_position``. Pre-training, reference conversion, head transfer and GRPO all produce this layout, so any of
+them can feed the next stage or an evaluation.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+
+from mdiff_jax.training.checkpoint import STATE_ITEM, Checkpointer
+
+CONFIG_FILE = "config.json"
+
+
+def read_config(workdir) -> ml_collections.ConfigDict:
+    """The config a run was made with (tuples come back as lists, which every consumer accepts)."""
+    path = Path(workdir) / CONFIG_FILE
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file; is {workdir} a run directory?") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    data.setdefault("model", {})
+    if "strategies" in data["model"]:
+        data["model"]["strategies"] = tuple(data["model"]["strategies"])
+    return ml_collections.ConfigDict(data)
+
+
+def write_config(workdir, config) -> None:
+    Path(workdir).mkdir(parents=True, exist_ok=True)
+    (Path(workdir) / CONFIG_FILE).write_text(config.to_json(indent=2) + "\n")
+
+
+def load_state_tree(workdir, step: int | None = None) -> tuple[dict, int]:
+    """The latest (or ``step``) checkpoint's state as saved, without a target structure: plain dicts of arrays.
+
+    Enough for parameters (plain dicts already); optimizer states come back as containers, not optax types, so a
+    resuming trainer restores with its own abstract state instead (:meth:`Checkpointer.restore`).
+    """
+    directory = Path(workdir).absolute() / "checkpoints"
+    if not directory.is_dir():
+        raise FileNotFoundError(f"{directory}: no checkpoints")
+    steps = sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit())
+    if step is None:
+        if not steps:
+            raise FileNotFoundError(f"{directory}: no checkpoints")
+        step = steps[-1]
+    checkpointer = ocp.StandardCheckpointer()
+    try:
+        state = checkpointer.restore(directory / str(step) / STATE_ITEM)
+    except Exception as e:
+        raise ValueError(f"{directory / str(step)}: unreadable checkpoint ({type(e).__name__}: {e})") from e
+    finally:
+        checkpointer.close()
+    return state, step
+
+
+def load_params(workdir, ema: bool = True, step: int | None = None):
+    """``(config, params)`` of a run: the EMA parameters by default (what the reference plans with)."""
+    config = read_config(workdir)
+    state, _ = load_state_tree(workdir, step)
+    params = state["ema_params" if ema else "params"]
+    return config, jax.tree.map(np.asarray, params)
+
+
+def write_params_run(workdir, config, params, ema_params=None, step: int = 0, seed: int = 0) -> Path:
+    """Writes a run directory whose checkpoint holds ``params``, ``ema_params`` (default: a copy of ``params``) and
+    a fresh optimizer state.
+
+    Used by the reference conversion and the head transfer: the result loads everywhere a pre-trained run does,
+    and ``experiments.pretrain`` can continue training from it.
+    """
+    from mdiff_jax.training.optim import make_optimizer
+
+    workdir = Path(workdir)
+    if (workdir / "checkpoints").exists() and any((workdir / "checkpoints").iterdir()):
+        raise FileExistsError(f"{workdir / 'checkpoints'} already holds checkpoints: refusing to overwrite")
+    write_config(workdir, config)
+    params = jax.tree.map(np.asarray, params)
+    opt_state = (make_optimizer(config.train, steps_per_epoch=1)[0].init(params)
+                 if "train" in config else {})
+    state = {
+        "params": params,
+        "ema_params": jax.tree.map(np.array, params if ema_params is None else ema_params),
+        "opt_state": opt_state,
+        "step": np.int32(step),
+        "rng": np.asarray(jax.random.key_data(jax.random.key(seed))),
+        "data_position": {"epoch": np.int32(0), "index": np.int32(0)},
+    }
+    checkpointer = Checkpointer(workdir, async_save=False)
+    checkpointer.save(step, state)
+    checkpointer.close()
+    return workdir
