@@ -42,6 +42,12 @@ def model_config() -> ml_collections.ConfigDict:
     c.mlp_ratio = 4
     c.encoder_drop_path_rate = 0.1
     c.decoder_drop_path_rate = 0.1
+    # Widths the reference hard-codes; they dominate the encoder's cost, so CPU-sized configs shrink them.
+    c.mixer_tokens = 64  # agent / lane MLP-Mixer tokens
+    c.mixer_channels = 128  # agent / lane MLP-Mixer channels
+    c.route_mixer_tokens = 32
+    c.route_mixer_channels = 64
+    c.preproj_hidden = 512  # DiT trajectory pre-projection hidden width
     # Strategy output heads, in strategy-id order. Pre-training uses a single head (the first name).
     c.strategies = DEFAULT_STRATEGIES
     # False: the released reference code (no residual after the DiT cross-attention and its second MLP).

@@ -129,20 +129,23 @@ def test_load_state_dict_formats(tmp_path, state_dict):
 
 
 def test_convert_reference_program(tmp_path, state_dict):
-    checkpoint, output = tmp_path / "reference.npz", tmp_path / "out" / "params.npz"
+    checkpoint, workdir = tmp_path / "reference.npz", tmp_path / "run"
     np.savez(checkpoint, **state_dict)
     overrides = ["--config.model.hidden_dim=64", "--config.model.encoder_depth=2", "--config.model.decoder_depth=2",
-                 "--config.model.num_heads=4"]
+                 "--config.model.num_heads=4", "--config.model.strategies=('base','aggressive')"]
     result = subprocess.run(
-        [sys.executable, "-m", "experiments.convert_reference", f"--checkpoint={checkpoint}", f"--output={output}",
-         *overrides],
-        cwd=REPO, capture_output=True, text=True, check=False, env={"PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"},
+        [sys.executable, "-m", "experiments.convert_reference", f"--state_dict={checkpoint}", f"--workdir={workdir}",
+         "--config=experiments/configs/paper.py", *overrides],
+        cwd=REPO, capture_output=True, text=True, check=False,
+        env={"PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"},
     )
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout.strip().splitlines()[-1])
-    assert summary["heads"] == list(CFG.model.strategies)
-    with np.load(output) as written:
-        assert json.loads(str(written["__config__"]))["model"]["hidden_dim"] == 64
-        np.testing.assert_array_equal(written["decoder/heads/comfortable/proj_4/kernel"],
+    assert summary["heads"] == ["base", "aggressive"]
+    from mdiff_jax.training.run_dir import load_params
+
+    config, params = load_params(workdir)
+    assert config.model.hidden_dim == 64 and tuple(config.model.strategies) == ("base", "aggressive")
+    for head in ("base", "aggressive"):
+        np.testing.assert_array_equal(params["decoder"]["heads"][head]["proj_4"]["kernel"],
                                       state_dict["decoder.decoder.dit.final_layer.proj.4.weight"].T)
-        assert len(written.files) == 1 + len(jax.tree.leaves(network.abstract_params(CFG)))

@@ -13,6 +13,11 @@ def get_config():
     c.model.encoder_depth = 2
     c.model.decoder_depth = 2
     c.model.num_heads = 4
+    c.model.mixer_tokens = 32
+    c.model.mixer_channels = 64
+    c.model.route_mixer_tokens = 16
+    c.model.route_mixer_channels = 32
+    c.model.preproj_hidden = 128
     c.data.num_synthetic = 2000
     c.data.num_eval = 100
     c.train.batch_size = 32

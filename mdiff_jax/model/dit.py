@@ -74,6 +74,8 @@ class RouteEncoder(nn.Module):
 
     hidden_dim: int
     dropout_rate: float
+    mixer_tokens: int = ROUTE_MIXER_TOKENS
+    mixer_channels: int = ROUTE_MIXER_CHANNELS
 
     @nn.compact
     def __call__(self, route_lanes: jax.Array, train: bool = False) -> jax.Array:
@@ -81,8 +83,8 @@ class RouteEncoder(nn.Module):
         has_route = jnp.any(points != 0, axis=(1, 2))
         x = mix_and_pool(
             points,
-            Mlp(ROUTE_MIXER_CHANNELS, ROUTE_MIXER_CHANNELS, name="channel_pre_project"),
-            Mlp(ROUTE_MIXER_TOKENS, ROUTE_MIXER_TOKENS, axis=0, name="token_pre_project"),
+            Mlp(self.mixer_channels, self.mixer_channels, name="channel_pre_project"),
+            Mlp(self.mixer_tokens, self.mixer_tokens, axis=0, name="token_pre_project"),
             [MixerBlock(self.dropout_rate, name="Mixer")],
             train,
         )
@@ -173,6 +175,7 @@ class DiTTrunk(nn.Module):
         attention_dropout_rate: ``decoder_drop_path_rate`` (attention-weight dropout of ``attn`` / ``cross_attn``).
         route_dropout_rate: ``encoder_drop_path_rate`` (the reference builds the RouteEncoder with it).
         paper_residuals: See :class:`DiTBlock`.
+        route_mixer_tokens, route_mixer_channels, preproj_hidden: widths the reference hard-codes (32, 64, 512).
     """
 
     hidden_dim: int
@@ -182,12 +185,16 @@ class DiTTrunk(nn.Module):
     attention_dropout_rate: float
     route_dropout_rate: float
     paper_residuals: bool = False
+    route_mixer_tokens: int = ROUTE_MIXER_TOKENS
+    route_mixer_channels: int = ROUTE_MIXER_CHANNELS
+    preproj_hidden: int = PREPROJ_HIDDEN
 
     def setup(self):
         d = self.hidden_dim
-        self.route_encoder = RouteEncoder(d, self.route_dropout_rate)
+        self.route_encoder = RouteEncoder(d, self.route_dropout_rate, self.route_mixer_tokens,
+                                          self.route_mixer_channels)
         self.agent_embedding = nn.Embed(2, d, embedding_init=embedding_normal)
-        self.preproj = Mlp(PREPROJ_HIDDEN, d)
+        self.preproj = Mlp(self.preproj_hidden, d)
         self.t_embedder = TimestepEmbedder(d)
         self.blocks = [
             DiTBlock(d, self.num_heads, self.mlp_ratio, self.attention_dropout_rate, self.paper_residuals)

@@ -56,6 +56,8 @@ class AgentFusionEncoder(nn.Module):
     hidden_dim: int
     depth: int
     dropout_rate: float
+    mixer_tokens: int = ITEM_MIXER_TOKENS
+    mixer_channels: int = ITEM_MIXER_CHANNELS
 
     @nn.compact
     def __call__(self, agents: jax.Array, train: bool = False):
@@ -66,12 +68,12 @@ class AgentFusionEncoder(nn.Module):
         x = jnp.concatenate([states, step_valid[..., None].astype(states.dtype)], axis=-1)
         x = mix_and_pool(
             x,
-            Mlp(ITEM_MIXER_CHANNELS, ITEM_MIXER_CHANNELS, name="channel_pre_project"),
-            Mlp(ITEM_MIXER_TOKENS, ITEM_MIXER_TOKENS, axis=0, name="token_pre_project"),
+            Mlp(self.mixer_channels, self.mixer_channels, name="channel_pre_project"),
+            Mlp(self.mixer_tokens, self.mixer_tokens, axis=0, name="token_pre_project"),
             [MixerBlock(self.dropout_rate, name=f"blocks_{i}") for i in range(self.depth)],
             train,
         )
-        x = x + linear(ITEM_MIXER_CHANNELS, name="type_emb")(agent_type)
+        x = x + linear(self.mixer_channels, name="type_emb")(agent_type)
         x = layer_norm(name="norm")(x)
         x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, name="emb_project")(x, train)
         x = jnp.where(agent_valid[..., None], x, 0.0)
@@ -111,6 +113,8 @@ class LaneFusionEncoder(nn.Module):
     hidden_dim: int
     depth: int
     dropout_rate: float
+    mixer_tokens: int = ITEM_MIXER_TOKENS
+    mixer_channels: int = ITEM_MIXER_CHANNELS
 
     @nn.compact
     def __call__(self, lanes: jax.Array, speed_limit: jax.Array, has_speed_limit: jax.Array, train: bool = False):
@@ -123,17 +127,17 @@ class LaneFusionEncoder(nn.Module):
 
         x = mix_and_pool(
             points,
-            Mlp(ITEM_MIXER_CHANNELS, ITEM_MIXER_CHANNELS, name="channel_pre_project"),
-            Mlp(ITEM_MIXER_TOKENS, ITEM_MIXER_TOKENS, axis=0, name="token_pre_project"),
+            Mlp(self.mixer_channels, self.mixer_channels, name="channel_pre_project"),
+            Mlp(self.mixer_tokens, self.mixer_tokens, axis=0, name="token_pre_project"),
             [MixerBlock(self.dropout_rate, name=f"blocks_{i}") for i in range(self.depth)],
             train,
         )
-        known_speed = linear(ITEM_MIXER_CHANNELS, name="speed_limit_emb")(speed_limit)
-        unknown_speed = nn.Embed(1, ITEM_MIXER_CHANNELS, embedding_init=embedding_normal, name="unknown_speed_emb")(
+        known_speed = linear(self.mixer_channels, name="speed_limit_emb")(speed_limit)
+        unknown_speed = nn.Embed(1, self.mixer_channels, embedding_init=embedding_normal, name="unknown_speed_emb")(
             jnp.zeros((1,), jnp.int32)
         )[0]
         speed = jnp.where(has_speed_limit.astype(bool), known_speed, unknown_speed)
-        x = x + speed + linear(ITEM_MIXER_CHANNELS, name="traffic_emb")(traffic_light)
+        x = x + speed + linear(self.mixer_channels, name="traffic_emb")(traffic_light)
         x = layer_norm(name="norm")(x)
         x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, name="emb_project")(x, train)
         x = jnp.where(lane_valid[..., None], x, 0.0)
@@ -195,6 +199,8 @@ class Encoder(nn.Module):
         num_heads: Fusion attention heads.
         mlp_ratio: Fusion Mlp expansion.
         dropout_rate: ``encoder_drop_path_rate`` (dropout, attention dropout and DropPath).
+        mixer_tokens, mixer_channels: token and channel widths of the agent and lane MLP-Mixers (the reference
+            hard-codes 64 and 128; smaller values make CPU-sized models).
     """
 
     hidden_dim: int
@@ -202,6 +208,8 @@ class Encoder(nn.Module):
     num_heads: int
     mlp_ratio: float
     dropout_rate: float
+    mixer_tokens: int = ITEM_MIXER_TOKENS
+    mixer_channels: int = ITEM_MIXER_CHANNELS
 
     @nn.compact
     def __call__(
@@ -227,13 +235,15 @@ class Encoder(nn.Module):
             (encoding [B, N + S + L, D], token invalid mask [B, N + S + L], True = padding, before the token-0 rule).
         """
         agents, agent_invalid, agent_pos = AgentFusionEncoder(
-            self.hidden_dim, self.depth, self.dropout_rate, name="neighbor_encoder"
+            self.hidden_dim, self.depth, self.dropout_rate, self.mixer_tokens, self.mixer_channels,
+            name="neighbor_encoder",
         )(neighbor_agents_past, train)
         static, static_invalid, static_pos = StaticFusionEncoder(
             self.hidden_dim, self.dropout_rate, name="static_encoder"
         )(static_objects, train)
         lane, lane_invalid, lane_pos = LaneFusionEncoder(
-            self.hidden_dim, self.depth, self.dropout_rate, name="lane_encoder"
+            self.hidden_dim, self.depth, self.dropout_rate, self.mixer_tokens, self.mixer_channels,
+            name="lane_encoder",
         )(lanes, lanes_speed_limit, lanes_has_speed_limit, train)
         for key, value in [
             ("neighbor_features", agents), ("neighbor_pos", agent_pos),

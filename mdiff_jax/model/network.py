@@ -145,6 +145,8 @@ def build_encoder(config) -> Encoder:
         num_heads=int(m.num_heads),
         mlp_ratio=float(m.mlp_ratio),
         dropout_rate=float(m.encoder_drop_path_rate),
+        mixer_tokens=int(m.mixer_tokens),
+        mixer_channels=int(m.mixer_channels),
     )
 
 
@@ -159,6 +161,9 @@ def build_trunk(config) -> DiTTrunk:
         attention_dropout_rate=float(m.decoder_drop_path_rate),
         route_dropout_rate=float(m.encoder_drop_path_rate),
         paper_residuals=bool(m.paper_residuals),
+        route_mixer_tokens=int(m.route_mixer_tokens),
+        route_mixer_channels=int(m.route_mixer_channels),
+        preproj_hidden=int(m.preproj_hidden),
     )
 
 

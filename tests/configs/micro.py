@@ -10,6 +10,11 @@ def get_config():
     c.model.encoder_depth = 1
     c.model.decoder_depth = 1
     c.model.num_heads = 2
+    c.model.mixer_tokens = 8
+    c.model.mixer_channels = 16
+    c.model.route_mixer_tokens = 8
+    c.model.route_mixer_channels = 16
+    c.model.preproj_hidden = 32
     d = c.data
     d.agent_num, d.time_len, d.static_objects_num = 4, 6, 2
     d.lane_num, d.lane_len, d.route_num, d.route_len = 5, 4, 3, 4
