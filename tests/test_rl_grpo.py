@@ -1,0 +1,201 @@
+"""GRPO of one head on a toy setup (tiny model, small data layout, 2 scenes, G = 8).
+
+Two compiled steps serve the whole file: the paper's trajectory-level Gaussian ratio (velocity-only reward, a
+large learning rate so that a few steps show learning) and the per-step ratio (the default explicit weights).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from conftest import small_data_config
+from mdiff_jax.config import get_base_config
+from mdiff_jax.model import network
+from mdiff_jax.rl import config as rl_config
+from mdiff_jax.rl import grpo, masking
+
+STRATEGY = "aggressive"
+G, B = 8, 2
+
+
+def toy_config(ratio: str) -> ml_collections.ConfigDict:
+    c = get_base_config()
+    c.data = small_data_config()
+    c.model.hidden_dim, c.model.encoder_depth, c.model.decoder_depth, c.model.num_heads = 32, 1, 1, 2
+    c = rl_config.with_grpo(c)
+    c.grpo.group_size, c.grpo.mc_samples, c.grpo.ratio, c.grpo.kl_beta = G, 4, ratio, 0.01
+    if ratio == "trajectory_gaussian":
+        # The random toy model's samples barely depend on the noise (sigma_MC sits at the floor), so the summed KL
+        # between fitted Gaussians is huge once the head moves; a negligible beta still runs the reference rollouts.
+        c.grpo.kl_beta = 1e-8
+        c.grpo.learning_rate = 1e-2
+        c.grpo.rewards.explicit[STRATEGY] = ml_collections.ConfigDict({"velocity": 1.0})
+    return c
+
+
+def random_params(config, seed: int = 0):
+    """Random weights everywhere (a fresh adaLN-Zero head would output x0 = 0 for every noise: degenerate groups),
+    then the pre-trained-head copy of M-Diffusion (``replicate_head``)."""
+    rng = np.random.default_rng(seed)
+    flat = {}
+    for path, leaf in traverse_util.flatten_dict(network.abstract_params(config)).items():
+        shape = tuple(leaf.shape)
+        scale = 1.0 / np.sqrt(shape[0]) if len(shape) == 2 and path[-1] != "embedding" else 0.1
+        flat[path] = (scale * rng.normal(size=shape) + (path[-1] == "scale")).astype(np.float32)
+    return network.replicate_head(traverse_util.unflatten_dict(flat), config, "base")
+
+
+def toy_scenes(config, batch: int = B, seed: int = 0) -> dict:
+    """Raw scenes: three parallel lanes with known limits and neighbours driving along them."""
+    d = config.data
+    rng = np.random.default_rng(seed)
+    f = d.future_len
+    ego = np.zeros((batch, d.ego_state_dim), np.float32)
+    ego[:, 2], ego[:, 4] = 1.0, 8.0
+    past = np.zeros((batch, d.agent_num, d.time_len, d.agent_state_dim), np.float32)
+    future = np.zeros((batch, d.agent_num, f, 3), np.float32)
+    lanes = np.zeros((batch, d.lane_num, d.lane_len, d.lane_state_dim), np.float32)
+    for b in range(batch):
+        for n in range(d.agent_num - 1):
+            x0, y, v = rng.uniform(5, 40), rng.choice([0.0, 3.5, -3.5]), rng.uniform(2, 10)
+            t = 0.1 * np.arange(-d.time_len + 1, 1)
+            past[b, n, :, 0], past[b, n, :, 1], past[b, n, :, 2], past[b, n, :, 4] = x0 + v * t, y, 1.0, v
+            past[b, n, :, 6:9] = (2.0, 4.5, 1.0)
+            future[b, n, :, 0], future[b, n, :, 1] = x0 + v * 0.1 * np.arange(1, f + 1), y
+    xs = np.linspace(-10.0, 60.0, d.lane_len)
+    for i, y in enumerate((0.0, 3.5, -3.5)):
+        lanes[:, i, :, 0], lanes[:, i, :, 1], lanes[:, i, :, 2] = xs, y, xs[1] - xs[0]
+        lanes[:, i, :, 5], lanes[:, i, :, 7], lanes[:, i, :, 8] = 1.75, -1.75, 1.0
+    scene = {
+        "ego_current_state": ego,
+        "neighbor_agents_past": past,
+        "neighbor_agents_future": future,
+        "static_objects": np.zeros((batch, d.static_objects_num, d.static_objects_state_dim), np.float32),
+        "lanes": lanes,
+        "lanes_speed_limit": np.full((batch, d.lane_num, 1), 15.0, np.float32),
+        "lanes_has_speed_limit": np.ones((batch, d.lane_num, 1), bool),
+        "route_lanes": lanes[:, : d.route_num].copy(),
+    }
+    return {k: jnp.asarray(v) for k, v in scene.items()}
+
+
+_SETUPS = {}
+
+
+def setup_for(ratio: str):
+    """(config, params, jitted step, batch), built once per ratio type for the whole file."""
+    if ratio not in _SETUPS:
+        config = toy_config(ratio)
+        _SETUPS[ratio] = (config, random_params(config), grpo.make_grpo_step(config, STRATEGY), toy_scenes(config))
+    return _SETUPS[ratio]
+
+
+@pytest.fixture(params=["trajectory_gaussian", "per_step"])
+def setup(request):
+    return setup_for(request.param)
+
+
+def host(tree):
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Pieces
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def test_constant_reward_group_has_exactly_zero_advantage():
+    rewards = jnp.stack([jnp.full((G,), 0.1), jnp.full((G,), -1e4), jnp.arange(G, dtype=jnp.float32)], axis=1)
+    adv, degenerate = grpo.group_advantages(rewards, eps=1e-8, clip=5.0, degenerate_std=1e-6)
+    assert np.all(np.asarray(adv[:, :2]) == 0.0) and np.all(np.isfinite(adv))
+    assert degenerate.tolist() == [True, True, False]
+    np.testing.assert_allclose(jnp.mean(adv[:, 2]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(jnp.std(adv[:, 2]), 1.0, rtol=1e-5)
+
+
+def test_gaussian_fit_kl_and_surrogate():
+    samples = jnp.ones((4, 3))  # identical samples: std 0, floored, with a finite (zero) gradient
+    mu, sigma = grpo.gaussian_fit(samples, 0.1)
+    np.testing.assert_allclose(sigma, 0.1, rtol=1e-6)
+    grad = jax.grad(lambda x: jnp.sum(grpo.gaussian_fit(x, 0.1)[1]))(samples)
+    assert np.all(np.isfinite(grad))
+    kl = grpo.diag_gaussian_kl(jnp.array([1.0]), jnp.array([2.0]), jnp.array([0.0]), jnp.array([1.0]))
+    np.testing.assert_allclose(kl, np.log(0.5) + (4.0 + 1.0) / 2.0 - 0.5, rtol=1e-6)
+    np.testing.assert_allclose(grpo.diag_gaussian_kl(mu, sigma, mu, sigma), 0.0, atol=1e-7)
+    objective, clipped = grpo.clipped_surrogate(jnp.array([1.5, 1.5, 0.5, 1.0]), jnp.array([1.0, -1.0, -1.0, 2.0]),
+                                                0.2)
+    np.testing.assert_allclose(objective, [1.2, -1.5, -0.8, 2.0], rtol=1e-6)
+    assert clipped.tolist() == [True, False, True, False]
+    assert float(grpo.likelihood_ratio(jnp.array(1e6), jnp.array(0.0))) < np.inf
+
+
+def test_config_is_validated_at_factory_time():
+    config = toy_config("per_step")
+    config.grpo.rewards.explicit[STRATEGY].velocty = 1.0
+    with pytest.raises(ValueError, match="velocty"):
+        grpo.make_grpo_step(config, STRATEGY)
+    config = toy_config("trajectory_gaussian")
+    config.grpo.mc_samples = G + 1
+    with pytest.raises(ValueError, match="mc_samples"):
+        grpo.make_grpo_step(config, STRATEGY)
+    with pytest.raises(ValueError, match="sporty"):
+        grpo.make_grpo_step(toy_config("per_step"), "sporty")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Steps
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def test_on_policy_ratio_is_one(setup):
+    config, params, step, batch = setup
+    state = grpo.init_grpo_state(config, params, STRATEGY, jax.random.key(0))
+    _, metrics = step(state, batch)
+    assert abs(float(metrics["ratio_min"]) - 1.0) <= 1e-5 and abs(float(metrics["ratio_max"]) - 1.0) <= 1e-5
+    assert float(metrics["clip_fraction"]) == 0.0
+    np.testing.assert_allclose(metrics["kl"], 0.0, atol=1e-6)  # reference head == old head == current head
+    assert float(metrics["degenerate_fraction"]) < 1.0 and float(metrics["head_grad_norm"]) > 0
+    assert all(np.isfinite(v) for v in jax.tree.leaves(metrics))
+    if config.grpo.ratio == "per_step":  # default explicit weights: every term is reported
+        for name in ("velocity", "collision", "off_road", "speeding", "following_distance"):
+            assert f"reward/{name}_mean" in metrics
+
+
+def test_only_the_head_changes_and_the_ratio_moves_off_policy(setup):
+    config, params, step, batch = setup
+    state = grpo.init_grpo_state(config, params, STRATEGY, jax.random.key(1))
+    before = host({"params": state["params"], "ema_params": state["ema_params"]})
+    head_size = network.count_params(state["params"]["decoder"]["heads"][STRATEGY])
+    assert sum(a.size for a in masking.opt_state_arrays(state["opt_state"]) if a.ndim) == 2 * head_size
+    for _ in range(3):  # within one epoch: pi_old stays the initial head
+        state, metrics = step(state, batch)
+    after = host({"params": state["params"], "ema_params": state["ema_params"]})
+    for which in ("params", "ema_params"):
+        old, new = traverse_util.flatten_dict(before[which]), traverse_util.flatten_dict(after[which])
+        for path in old:
+            if path[:3] == ("decoder", "heads", STRATEGY):
+                assert not np.array_equal(old[path], new[path]), (which, path)
+            else:
+                assert np.array_equal(old[path].view(np.uint32), new[path].view(np.uint32)), (which, path)
+    assert sum(a.size for a in masking.opt_state_arrays(state["opt_state"]) if a.ndim) == 2 * head_size
+    assert int(state["step"]) == 3
+    assert max(abs(float(metrics["ratio_min"]) - 1.0), abs(float(metrics["ratio_max"]) - 1.0)) > 1e-4
+    state = grpo.sync_old_policy(state, STRATEGY)
+    head = state["params"]["decoder"]["heads"][STRATEGY]
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), state["old_head"], head))
+
+
+def test_a_few_steps_increase_the_rewarded_speed():
+    config, params, step, batch = setup_for("trajectory_gaussian")  # reward: velocity only
+    state = grpo.init_grpo_state(config, params, STRATEGY, jax.random.key(2))
+    speeds = []
+    for _ in range(6):  # on-policy GRPO: pi_old synchronised after every step
+        state, metrics = step(state, batch)
+        state = grpo.sync_old_policy(state, STRATEGY)
+        speeds.append(float(metrics["reward/velocity_mean"]))  # mean ego speed of the group sampled by pi_old
+    assert speeds[-1] > 1.2 * speeds[0], speeds
