@@ -1,0 +1,217 @@
+"""Batched closed-loop rollouts as ONE ``lax.scan`` over time (closed_loop_metrics.md §2, §7).
+
+Per step (§2 order, §7): observe -> planner (every ``plan_interval`` steps; the plan is kept in the carry in
+between) -> record the sample BEFORE the update -> LQR (§4) -> kinematic bicycle (§5) -> agents (§6: log replay, or
+IDM seeing the ego at t). Scenario-level functions are ``vmap``ped over the batch inside the scan body; the planner
+is called once per planning step on the whole batch.
+
+A planner is a pure function ``planner(observation, strategy_id, rng) -> [B, P, F, 4]`` (x, y, cos, sin in the
+ego frame of the observation; agent 0 is the ego) closed over its parameters. ``observation`` holds the model's
+``scene.INPUT_KEYS`` plus ``log_future`` [B, F, 3] (F = ``data_config.future_len``: the expert's logged future
+in the same frame, for the log-replay baseline). The strategy id at step t is ``schedule[t]`` (a traced int array: changing it mid-episode
+needs no recompilation).
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mdiff_jax.data.scene import INPUT_KEYS
+from mdiff_jax.sim import bicycle, geometry, idm, observation, tracker
+
+NUM_STEPS = 149  # §2: T = N - 1 history samples for N = 150 iterations
+PEDESTRIAN, BICYCLE, STATIC = 1, 2, 3
+Planner = Callable[[Mapping, jax.Array, jax.Array], jax.Array]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Planners.
+
+
+def log_replay_planner(obs, strategy_id, rng):
+    """Baseline: the expert's logged future as the plan (§13 'log replay', tracked by the LQR)."""
+    del strategy_id, rng
+    f = obs["log_future"]
+    return jnp.concatenate([f[..., :2], jnp.cos(f[..., 2:3]), jnp.sin(f[..., 2:3])], -1)[:, None]
+
+
+def constant_velocity_planner(obs, strategy_id, rng):
+    """Baseline: straight ahead at the current speed."""
+    del strategy_id, rng
+    v = obs["ego_current_state"][:, 4]
+    t = jnp.arange(1, obs["log_future"].shape[1] + 1) * tracker.DT
+    x = v[:, None] * t[None]
+    z = jnp.zeros_like(x)
+    return jnp.stack([x, z, z + 1, z], -1)[:, None]
+
+
+def model_planner(params, config) -> Planner:
+    """The diffusion planner (``mdiff_jax.planner.plan``) closed over its parameters and config."""
+    from mdiff_jax import planner as planner_lib
+
+    def fn(obs, strategy_id, rng):
+        return planner_lib.plan(params, {k: obs[k] for k in INPUT_KEYS}, strategy_id, rng, config=config)
+
+    return fn
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Rollout.
+
+
+def _plan_to_world(traj, pose):
+    """Ego plan [F, 4] in the frame of ``pose`` -> [F + 1, 3] scenario-frame rear-axle poses, current pose first."""
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    x = pose[0] + c * traj[:, 0] - s * traj[:, 1]
+    y = pose[1] + s * traj[:, 0] + c * traj[:, 1]
+    h = geometry.wrap_angle(jnp.arctan2(traj[:, 3], traj[:, 2]) + pose[2])
+    return jnp.concatenate([pose[None], jnp.stack([x, y, h], -1)], 0)
+
+
+def _log_future(scn, pose, t_log, length):
+    """The expert's logged rear-axle poses at t_log + 1 .. t_log + length in the frame of pose; past the end of the log
+    the last logged state is extrapolated at constant velocity."""
+    ego = scn["ego_state"]
+    want = t_log + 1 + jnp.arange(length)
+    idx = jnp.minimum(want, ego.shape[0] - 1)
+    rows = ego[idx]
+    extra = (want - idx).astype(jnp.float32) * tracker.DT
+    xy = observation.to_frame(rows[:, :2] + extra[:, None] * ego[-1, 3:5], pose)
+    return jnp.concatenate([xy, geometry.wrap_angle(rows[:, 2] - pose[2])[:, None]], -1)
+
+
+def _track(plan, offset, state: bicycle.EgoState, interval):
+    padded = jnp.concatenate([plan, jnp.repeat(plan[-1:], interval, 0)], 0)
+    window = jax.lax.dynamic_slice_in_dim(padded, offset, plan.shape[0], 0)
+    accel, steer_rate = tracker.lqr_command(window, state.pose, state.speed, state.steering)
+    return bicycle.step(state, accel, steer_rate)
+
+
+def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array, *, data_config, current: int,
+            num_steps: int = NUM_STEPS, plan_interval: int = 1, reactive: bool = False) -> dict:
+    """Simulates a batch of scenarios (§2, §7) and returns the metric episodes (``eval.closed_loop`` layout).
+
+    Args:
+      planner: see the module docstring.
+      scn: batched scenario pytree (:func:`mdiff_jax.sim.scenario.stack`), leading axis B.
+      schedule: [num_steps] int32 strategy id per step.
+      rng: key (folded with the step index for each planning call).
+      data_config: ``config.data`` (observation sizes).
+      current: the log index of the first simulated step (``sim_current_index``; static).
+      num_steps: T recorded samples (<= log length - current - 1).
+      plan_interval: call the planner every this many steps (1 = 10 Hz, 5 = every 0.5 s).
+      reactive: CLS-R (IDM vehicles, replayed pedestrians / statics, bicycles dropped) instead of CLS-NR.
+    """
+    tl = data_config.time_len
+    ego0 = bicycle.from_log(scn["ego_state"][:, current])
+    paths, idm_state = jax.vmap(functools.partial(idm.build_paths, current=current))(scn)
+    kind = scn["agent_type"]
+    open_loop = (kind == PEDESTRIAN) | (kind == STATIC)
+
+    def agents_at(t_log, istate):
+        log_st = jax.lax.dynamic_index_in_dim(scn["agent_state"], t_log, axis=2, keepdims=False)
+        log_ok = jax.lax.dynamic_index_in_dim(scn["agent_valid"], t_log, axis=2, keepdims=False)
+        if not reactive:
+            return log_st, log_ok
+        live = paths.is_idm & istate.alive
+        st = jnp.where(live[..., None], jax.vmap(idm.states)(paths, istate), log_st)
+        return st, jnp.where(paths.is_idm, live, log_ok & open_loop)
+
+    hist0 = jax.lax.dynamic_slice_in_dim(scn["agent_state"], current - tl + 1, tl, axis=2)
+    hvalid0 = jax.lax.dynamic_slice_in_dim(scn["agent_valid"], current - tl + 1, tl, axis=2)
+    if reactive:
+        hvalid0 = hvalid0 & (paths.is_idm | open_loop)[..., None]
+    horizon = data_config.future_len
+    if horizon <= tracker.HORIZON:
+        raise ValueError(f"the LQR needs plans longer than {tracker.HORIZON} steps, got future_len={horizon}")
+    plan0 = jnp.repeat(ego0.pose[:, None], horizon + 1, 1)
+    log0 = scn["ego_state"][:, current]
+    lat0 = -log0[:, 5] * jnp.sin(log0[:, 2]) + log0[:, 6] * jnp.cos(log0[:, 2])
+    observe = jax.vmap(functools.partial(observation.observe, data_config=data_config),
+                       in_axes=(0, 0, 0, 0, 0, None))
+
+    def body(carry, t):
+        ego, istate, hist, hvalid, plan, plan_t = carry
+        t_log = current + t
+        agents, agents_ok = agents_at(t_log, istate)
+        hist = jnp.concatenate([hist[:, :, 1:], agents[:, :, None]], 2)
+        hvalid = jnp.concatenate([hvalid[:, :, 1:], agents_ok[:, :, None]], 2)
+
+        def replan(_):
+            cur = jax.vmap(observation.ego_current_state)(ego.speed, ego.accel, ego.steering, ego.yaw_rate)
+            obs = observe(scn, hist, hvalid, ego.pose, cur, t_log)
+            obs["log_future"] = jax.vmap(_log_future, in_axes=(0, 0, None, None))(
+                scn, ego.pose, t_log, horizon)
+            traj = planner(obs, schedule[t], jax.random.fold_in(rng, t))
+            return jax.vmap(_plan_to_world)(traj[:, 0], ego.pose), t
+
+        plan, plan_t = jax.lax.cond(t % plan_interval == 0, replan, lambda _: (plan, plan_t), None)
+        lat = jnp.where(t == 0, lat0, 0.0)
+        lon = ego.center_accel_lon()
+        record = {
+            "ego_pose": ego.pose, "ego_speed": ego.speed, "ego_accel_lon": lon, "ego_accel_lat": lat,
+            "ego_accel_rear": jnp.hypot(ego.accel, lat), "agent_state": agents, "agent_valid": agents_ok,
+        }
+        new_ego = jax.vmap(functools.partial(_track, interval=plan_interval), in_axes=(0, None, 0))(
+            plan, t - plan_t, ego)
+        if reactive:
+            nxt, nxt_ok = agents_at(t_log + 1, istate)
+            centre = geometry.ego_center(ego.pose)
+            ego_size = jnp.array([geometry.EGO_WIDTH, geometry.EGO_LENGTH])
+            istate = jax.vmap(idm.step, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
+                paths, istate, scn["agent_size"], centre, ego.speed, ego_size, nxt, nxt_ok & open_loop)
+        return (new_ego, istate, hist, hvalid, plan, plan_t), record
+
+    init = (ego0, idm_state, hist0, hvalid0, plan0, jnp.int32(0))
+    _, rec = jax.lax.scan(body, init, jnp.arange(num_steps, dtype=jnp.int32))
+    ep = {k: jnp.moveaxis(v, 0, 1) for k, v in rec.items()}  # [B, T, ...]
+    ep["agent_state"] = jnp.moveaxis(ep["agent_state"], 1, 2)  # [B, A, T, 5]
+    ep["agent_valid"] = jnp.moveaxis(ep["agent_valid"], 1, 2)
+    batch = scn["ego_state"].shape[0]
+    ep["valid"] = jnp.ones((batch, num_steps), bool)
+    ep["expert_pose"] = scn["ego_state"][:, current:current + num_steps + 1, :3]
+    ep["agent_size"] = scn["agent_size"]
+    ep["agent_type"] = jnp.where(reactive & (kind == BICYCLE), -1, kind)
+    for k in ("lane_centerline", "lane_left", "lane_right", "lane_valid", "lane_speed_limit", "lane_has_speed_limit",
+              "lane_successors", "lane_is_connector", "intersection_polygon", "intersection_valid"):
+        ep[k] = scn[k]
+    return ep
+
+
+def make_rollout(planner: Planner, *, data_config, current: int, num_steps: int = NUM_STEPS, plan_interval: int = 1,
+                 reactive: bool = False):
+    """A jitted ``(scn, schedule, rng) -> episodes`` for one planner and static settings."""
+    return jax.jit(functools.partial(rollout, planner, data_config=data_config, current=current, num_steps=num_steps,
+                                     plan_interval=plan_interval, reactive=reactive))
+
+
+def sim_seconds_per_wall_second(planner: Planner, scn: Mapping, *, data_config, current: int,
+                                num_steps: int = NUM_STEPS, plan_interval: int = 1, reactive: bool = False,
+                                repeats: int = 1) -> dict:
+    """Benchmark (issue 6 item 7): simulated seconds per wall-clock second of a jitted batched rollout.
+
+    Returns:
+      {"sim_seconds_per_wall_second": per-scenario simulated time / wall time, "scenario_seconds_per_wall_second":
+      the same times the batch size, "compile_s", "run_s", "batch"}.
+    """
+    fn = make_rollout(planner, data_config=data_config, current=current, num_steps=num_steps,
+                      plan_interval=plan_interval, reactive=reactive)
+    schedule = jnp.zeros(num_steps, jnp.int32)
+    rng = jax.random.key(0)
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(scn, schedule, rng))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        jax.block_until_ready(fn(scn, schedule, rng))
+    run_s = (time.perf_counter() - t0) / repeats
+    batch = int(np.shape(scn["ego_state"])[0])
+    sim_s = num_steps * tracker.DT
+    return {"sim_seconds_per_wall_second": sim_s / run_s, "scenario_seconds_per_wall_second": batch * sim_s / run_s,
+            "compile_s": compile_s, "run_s": run_s, "batch": batch}

@@ -1,0 +1,177 @@
+"""Closed-loop simulator (closed_loop_metrics.md §2 - §7) on synthetic scenes: baselines' sanity scores, the
+strategy schedule without recompilation, planner intervals, reactive agents, the observation builder, benchmark."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from mdiff_jax.config import data_config as make_data_config
+from mdiff_jax.data.synthetic import generate_scenes
+from mdiff_jax.eval import closed_loop as cl
+from mdiff_jax.sim import rollout, scenario
+
+STEPS = 60
+INDICES = (0, 1, 5, 9)  # left turn, ramp merge, curve with a lane change, left turn
+
+
+@pytest.fixture(scope="module")
+def data_config():
+    return make_data_config()
+
+
+@pytest.fixture(scope="module")
+def scenes(data_config):
+    return generate_scenes(0, INDICES, data_config)
+
+
+@pytest.fixture(scope="module")
+def scn(scenes):
+    return scenario.stack([scenario.from_scene(s) for s in scenes])
+
+
+def run(planner, scn, data_config, schedule=None, **kw):
+    fn = rollout.make_rollout(planner, data_config=data_config, current=int(scn["current_index"][0]),
+                              num_steps=STEPS, **kw)
+    schedule = jnp.zeros(STEPS, jnp.int32) if schedule is None else schedule
+    return fn, jax.device_get(cl.score_batch(fn(scn, schedule, jax.random.key(0))))
+
+
+def swerve_planner(obs, strategy_id, rng):
+    """Leaves the road: 2 m/s^2 of lateral drift (10 m left after about 3 s)."""
+    del strategy_id, rng
+    v = jnp.maximum(obs["ego_current_state"][:, 4], 5.0)
+    t = jnp.arange(1, 81) * 0.1
+    x, y = v[:, None] * t, jnp.broadcast_to(1.0 * t ** 2, (v.shape[0], 80))
+    h = jnp.arctan2(2.0 * t, v[:, None])
+    return jnp.stack([x, y, jnp.cos(h), jnp.sin(h)], -1)[:, None]
+
+
+def speed_by_strategy_planner(obs, strategy_id, rng):
+    """Straight ahead at 2 m/s under strategy 0 and 8 m/s under any other (to exercise the schedule)."""
+    del rng
+    v = jnp.where(strategy_id == 0, 2.0, 8.0)
+    t = jnp.arange(1, 81) * 0.1
+    x = jnp.broadcast_to(v * t, (obs["ego_current_state"].shape[0], 80))
+    z = jnp.zeros_like(x)
+    return jnp.stack([x, z, z + 1, z], -1)[:, None]
+
+
+def test_scenario_validate_rejects_missing_keys(scenes):
+    bad = {k: v for k, v in scenes[0].items() if k != "sim_lane_valid"}
+    with pytest.raises(scenario.ScenarioError, match="sim_lane_valid"):
+        scenario.validate(bad)
+
+
+def test_log_replay_scores_high_and_constant_velocity_lower(scn, data_config):
+    _, log = run(rollout.log_replay_planner, scn, data_config)
+    _, cv = run(rollout.constant_velocity_planner, scn, data_config)
+    log_score, cv_score = cl.summarize(log)["score"], cl.summarize(cv)["score"]
+    assert log_score >= 90.0
+    assert cv_score < log_score - 20.0
+    assert log["drivable"].min() == 1.0 and log["no_collision"].min() == 1.0
+
+
+def test_off_road_planner_gets_zero_drivable(scn, data_config):
+    _, out = run(swerve_planner, scn, data_config)
+    np.testing.assert_array_equal(out["drivable"], 0.0)
+    np.testing.assert_array_equal(out["score"], 0.0)
+
+
+def test_strategy_schedule_changes_without_recompiling(scn, data_config):
+    fn, slow = run(speed_by_strategy_planner, scn, data_config)
+    switch = jnp.where(jnp.arange(STEPS) < STEPS // 3, 0, 1).astype(jnp.int32)
+    mixed = jax.device_get(cl.score_batch(fn(scn, switch, jax.random.key(0))))
+    assert fn._cache_size() == 1
+    assert np.all(mixed["mean_speed"] > slow["mean_speed"] + 1.0)
+
+
+def test_plan_interval_half_second(scn, data_config):
+    _, out = run(rollout.log_replay_planner, scn, data_config, plan_interval=5)
+    assert cl.summarize(out)["score"] >= 90.0
+
+
+def test_reactive_agents(scn, data_config):
+    current = int(scn["current_index"][0])
+    fn = rollout.make_rollout(rollout.log_replay_planner, data_config=data_config, current=current,
+                              num_steps=STEPS, reactive=True)
+    ep = jax.device_get(fn(scn, jnp.zeros(STEPS, jnp.int32), jax.random.key(0)))
+    kind = scn["agent_type"]
+    # Bicycles are dropped (§1); vehicles are IDM agents only if present at the start; every state finite.
+    assert not ep["agent_valid"][kind == 2].any()
+    assert np.isfinite(ep["agent_state"]).all()
+    vehicles = (kind == 0) & scn["agent_valid"][:, :, current]
+    np.testing.assert_array_equal(ep["agent_valid"][:, :, 0][vehicles], True)
+    # The IDM agents start at their logged positions and move no faster than they could accelerate (1 m/s^2).
+    start = scn["agent_state"][:, :, current, :2]
+    np.testing.assert_allclose(ep["agent_state"][:, :, 0, :2][vehicles], start[vehicles], atol=1e-4)
+    speed = np.linalg.norm(ep["agent_state"][..., 3:5], axis=-1)
+    assert (np.diff(speed, axis=-1)[vehicles[:, :, None].repeat(STEPS - 1, -1) & ep["agent_valid"][:, :, 1:]]
+            <= 0.1 + 1e-4).all()
+    out = jax.device_get(cl.score_batch(ep))
+    assert 0.0 <= cl.summarize(out)["score"] <= 100.0
+
+
+def test_observation_matches_scene_tensors(scenes, scn, data_config):
+    """At the first step the observation equals the npz planner inputs (§7 observe; assembly's layout)."""
+    from mdiff_jax.sim import observation
+
+    import functools
+
+    c = data_config
+    current = int(scn["current_index"][0])
+    observe = jax.jit(functools.partial(observation.observe, data_config=c))
+    for b, scene in enumerate(scenes):
+        s = jax.tree.map(lambda a: a[b], scn)
+        ego = s["ego_state"][current]
+        pose = jnp.asarray(ego[:3])
+        cur = observation.ego_current_state(jnp.float32(np.hypot(*ego[3:5])), 0.0, 0.0, 0.0)
+        hist = s["agent_state"][:, current - c.time_len + 1:current + 1]
+        hv = s["agent_valid"][:, current - c.time_len + 1:current + 1]
+        obs = jax.device_get(observe(s, hist, hv, pose, cur, current))
+        np.testing.assert_allclose(obs["ego_current_state"][4], scene["ego_current_state"][4], atol=1e-3)
+        # Neighbours: same current positions (the npz slots are the nearest agents too).
+        ref = scene["neighbor_agents_past"][:, -1]
+        got = obs["neighbor_agents_past"][:, -1]
+        n = int((np.abs(ref).sum(-1) > 0).sum())
+        np.testing.assert_allclose(np.sort(got[:n, 0]), np.sort(ref[:n, 0]), atol=1e-3)
+        # Lanes: same count and the nearest lane's centre within 1 m.
+        count = lambda x: int((np.abs(x).sum((-1, -2)) > 0).sum())
+        assert abs(count(obs["lanes"]) - count(scene["lanes"])) <= 2
+        assert count(obs["route_lanes"]) > 0
+        np.testing.assert_allclose(obs["lanes"][0, :, :2].mean(0), scene["lanes"][0, :, :2].mean(0), atol=1.0)
+
+
+def test_benchmark_function(scn, data_config):
+    small = jax.tree.map(lambda a: a[:2], scn)
+    out = rollout.sim_seconds_per_wall_second(rollout.constant_velocity_planner, small, data_config=data_config,
+                                              current=int(scn["current_index"][0]), num_steps=10)
+    assert out["batch"] == 2 and out["sim_seconds_per_wall_second"] > 0
+    assert out["scenario_seconds_per_wall_second"] == pytest.approx(2 * out["sim_seconds_per_wall_second"])
+
+
+def test_diffusion_planner_in_the_loop(scn, data_config):
+    """The real planner (random tiny parameters, 2 solver steps) inside the scan, two heads switched mid-episode."""
+    from experiments.configs import tiny
+    from mdiff_jax.model import network
+
+    from conftest import small_data_config
+
+    config = tiny.get_config()
+    config.data = small_data_config()
+    config.data.future_len = 20  # the LQR needs more than 10 plan steps
+    config.model.strategies = ("base", "aggressive")
+    config.model.hidden_dim = 32
+    config.model.encoder_depth = config.model.decoder_depth = 1
+    config.diffusion.num_steps = 2
+    params = network.init_params(config, jax.random.key(0))
+    small = jax.tree.map(lambda a: a[:2], scn)
+    steps = 10
+    fn = rollout.make_rollout(rollout.model_planner(params, config), data_config=config.data,
+                              current=int(scn["current_index"][0]), num_steps=steps, plan_interval=5)
+    schedule = jnp.array([0] * 5 + [1] * 5, jnp.int32)
+    ep = jax.device_get(fn(small, schedule, jax.random.key(1)))
+    assert ep["ego_pose"].shape == (2, steps, 3) and np.isfinite(ep["ego_pose"]).all()
+    fn(small, 1 - schedule, jax.random.key(1))
+    assert fn._cache_size() == 1
