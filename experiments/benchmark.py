@@ -24,7 +24,7 @@ from ml_collections import config_flags
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
 from mdiff_jax.model import network
-from mdiff_jax.planner import normalized_inputs, plan, plan_all_strategies
+from mdiff_jax.planner import encode_and_condition, plan, plan_all_strategies
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
 _WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train"], "what to time")
@@ -75,8 +75,7 @@ def benchmark_plan(config, repeats: int, batch: int = 1) -> dict:
     all_fn = jax.jit(functools.partial(plan_all_strategies, config=config))
     plan_all_ms = median_ms(lambda: jax.block_until_ready(all_fn(params, scene, rng)), repeats)
 
-    encode_fn = jax.jit(lambda p, s: network.precompute_condition(p, config, network.encode(p, config,
-                                                                                            normalized_inputs(s))))
+    encode_fn = jax.jit(lambda p, s: encode_and_condition(p, config, s)[1])
     encoder_ms = median_ms(lambda: jax.block_until_ready(encode_fn(params, scene)), repeats)
     cond = encode_fn(params, scene)
     x_t = jnp.zeros(cond.current_states.shape[:2] + (config.data.future_len + 1, 4), jnp.float32)

@@ -15,9 +15,8 @@ import json
 from absl import app, flags
 
 from mdiff_jax.config import DEFAULT_STRATEGIES
-from mdiff_jax.model import network
 from mdiff_jax.training.console import quiet_libraries
-from mdiff_jax.training.run_dir import load_state_tree, read_config, write_params_run
+from mdiff_jax.training.run_dir import transfer_heads
 
 _INIT = flags.DEFINE_string("init", None, "pre-trained run directory")
 _WORKDIR = flags.DEFINE_string("workdir", None, "run directory to create")
@@ -25,24 +24,11 @@ _STRATEGIES = flags.DEFINE_list("strategies", list(DEFAULT_STRATEGIES), "head na
 flags.mark_flags_as_required(["init", "workdir"])
 
 
-def transfer(init_workdir, workdir, strategies) -> dict:
-    """Writes the K-head run; returns a small summary."""
-    config = read_config(init_workdir)
-    state, step = load_state_tree(init_workdir)
-    source = tuple(config.model.strategies)[0]
-    config.model.strategies = tuple(strategies)
-    params = network.replicate_head(state["params"], config, source)
-    ema_params = network.replicate_head(state["ema_params"], config, source)
-    write_params_run(workdir, config, params, ema_params)
-    return {"init": str(init_workdir), "init_step": step, "source_head": source, "heads": list(strategies),
-            "workdir": str(workdir)}
-
-
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
     quiet_libraries()
-    print(json.dumps(transfer(_INIT.value, _WORKDIR.value, _STRATEGIES.value)))
+    print(json.dumps(transfer_heads(_INIT.value, _WORKDIR.value, _STRATEGIES.value)))
 
 
 if __name__ == "__main__":

@@ -28,6 +28,20 @@ def normalized_inputs(scene: Mapping) -> dict:
     return normalize_observation({k: jnp.asarray(scene[k]) for k in INPUT_KEYS if k in scene})
 
 
+def network_evaluation_times(config) -> jax.Array:
+    """The 11 times at which the solver calls the network: the grid's first ``num_steps`` points, then ``t_eps``."""
+    grid = dpm_solver.time_grid(VPSDE.from_config(config.diffusion), config.diffusion.num_steps,
+                                t_0=config.diffusion.t_eps)
+    return jnp.concatenate([grid[:-1], jnp.full((1,), config.diffusion.t_eps, jnp.float32)])
+
+
+def encode_and_condition(params, config, scene: Mapping):
+    """Encoder once, then everything of the DiT that the solver steps share (route encoding, cross-attention K/V and
+    the time-dependent adaLN terms at the known evaluation times)."""
+    enc = network.encode(params, config, normalized_inputs(scene))
+    return enc, network.precompute_condition(params, config, enc, times=network_evaluation_times(config))
+
+
 def _solve(config, denoise_fn, current_states, rng):
     """Initial noise, the solver, and the inverse normalisation: [B, P, F, 4] metres (x, y, cos h, sin h)."""
     x_T = dpm_solver.initial_noise(rng, current_states, config.data.future_len, config.diffusion.temperature)
@@ -49,8 +63,7 @@ def plan(params, scene: Mapping, strategy_id, rng: jax.Array, *, config) -> jax.
     Returns:
       [B, P, future_len, 4] (x, y, cos h, sin h) in metres: agent 0 is the ego plan, 1.. the neighbour predictions.
     """
-    enc = network.encode(params, config, normalized_inputs(scene))
-    cond = network.precompute_condition(params, config, enc)
+    enc, cond = encode_and_condition(params, config, scene)
     return _solve(config, network.make_denoise_fn(params, config, cond, strategy_id), enc.current_states, rng)
 
 
@@ -64,8 +77,7 @@ def plan_all_strategies(params, scene: Mapping, rng: jax.Array, *, config) -> ja
     Returns:
       [K, B, P, future_len, 4] in strategy-id order.
     """
-    enc = network.encode(params, config, normalized_inputs(scene))
-    cond = network.precompute_condition(params, config, enc)
+    enc, cond = encode_and_condition(params, config, scene)
     heads = [params["decoder"]["heads"][name] for name in network.strategy_names(config)]
     k, batch = len(heads), enc.current_states.shape[0]
     cond_k = _tile(cond, k)

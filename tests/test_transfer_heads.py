@@ -14,10 +14,9 @@ import pytest
 from conftest import random_scene
 from mdiff_jax.model import network
 from mdiff_jax.planner import plan
-from mdiff_jax.training.run_dir import load_params, read_config, write_params_run
+from mdiff_jax.training.run_dir import load_params, read_config, transfer_heads, write_params_run
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from experiments.transfer_heads import transfer  # noqa: E402
 from tests.configs.micro import get_config  # noqa: E402
 
 
@@ -29,7 +28,7 @@ def test_transfer_copies_the_single_head_into_every_head(tmp_path):
     ema = jax.tree.map(lambda p: p * 0.5, params)
     write_params_run(tmp_path / "pre", config, params, ema)
     strategies = ["base", "aggressive", "conservative", "comfortable"]
-    transfer(tmp_path / "pre", tmp_path / "heads", strategies)
+    transfer_heads(tmp_path / "pre", tmp_path / "heads", strategies)
 
     heads_config, heads_params = load_params(tmp_path / "heads")
     assert tuple(heads_config.model.strategies) == tuple(strategies)
@@ -48,6 +47,6 @@ def test_transfer_copies_the_single_head_into_every_head(tmp_path):
 def test_transfer_refuses_to_overwrite(tmp_path):
     config = get_config()
     write_params_run(tmp_path / "pre", config, network.init_params(config, jax.random.key(0)))
-    transfer(tmp_path / "pre", tmp_path / "heads", ["base", "aggressive"])
+    transfer_heads(tmp_path / "pre", tmp_path / "heads", ["base", "aggressive"])
     with pytest.raises(FileExistsError, match="refusing to overwrite"):
-        transfer(tmp_path / "pre", tmp_path / "heads", ["base", "aggressive"])
+        transfer_heads(tmp_path / "pre", tmp_path / "heads", ["base", "aggressive"])

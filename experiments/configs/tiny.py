@@ -24,6 +24,7 @@ def get_config():
     c.train.num_steps = 1500
     c.train.learning_rate = 1e-3
     c.train.warmup_epochs = 2
+    c.train.ema_decay = 0.99  # a 100-step horizon: 0.999 would leave a fifth of the initial weights after 1,500 steps
     c.train.augment = False
     c.train.log_every = 25
     c.train.checkpoint_every = 250

@@ -101,3 +101,22 @@ def write_params_run(workdir, config, params, ema_params=None, step: int = 0, se
     checkpointer.save(step, state)
     checkpointer.close()
     return workdir
+
+
+def transfer_heads(init_workdir, workdir, strategies) -> dict:
+    """M-Diffusion's weight-sharing initialisation (paper §3.3): a run with K heads, each a copy of the trained one.
+
+    Both the raw and the EMA parameters of ``init_workdir``'s latest checkpoint are transferred, so right after
+    transfer every head plans exactly what the single head planned. Returns a small summary.
+    """
+    from mdiff_jax.model import network
+
+    config = read_config(init_workdir)
+    state, step = load_state_tree(init_workdir)
+    source = tuple(config.model.strategies)[0]
+    config.model.strategies = tuple(strategies)
+    params = network.replicate_head(state["params"], config, source)
+    ema_params = network.replicate_head(state["ema_params"], config, source)
+    write_params_run(workdir, config, params, ema_params)
+    return {"init": str(init_workdir), "init_step": step, "source_head": source, "heads": list(strategies),
+            "workdir": str(workdir)}
