@@ -45,6 +45,8 @@ INPUT_KEYS = (
     "route_lanes_speed_limit",
     "route_lanes_has_speed_limit",
 )
+# What the network reads: every input but the route lanes' speed limits (unused by the reference model).
+MODEL_INPUT_KEYS = INPUT_KEYS[:7]
 TARGET_KEYS = ("ego_agent_future", "neighbor_agents_future")
 SCENE_KEYS = INPUT_KEYS + TARGET_KEYS
 

@@ -33,21 +33,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct, traverse_util
 
+from mdiff_jax.data.scene import MODEL_INPUT_KEYS
 from mdiff_jax.model.dit import DiTTrunk, FinalLayer
 from mdiff_jax.model.encoder import Encoder
 
 Params = Mapping[str, Any]
 
 # Scene keys the model reads (normalised tensors in the npz layout, reference_architecture.md sections 8-9).
-SCENE_KEYS = (
-    "ego_current_state",
-    "neighbor_agents_past",
-    "static_objects",
-    "lanes",
-    "lanes_speed_limit",
-    "lanes_has_speed_limit",
-    "route_lanes",
-)
+SCENE_KEYS = MODEL_INPUT_KEYS
 
 
 @struct.dataclass
