@@ -6,7 +6,8 @@ r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
 ``plan``: batch 1, every input slot valid, 10 solver steps: ``plan_ms`` (one strategy), ``plan_all_heads_ms`` (all
 K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. the head), ``compile_s`` (first
 ``plan`` call). ``train``: ``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, and
-``examples_per_sec``.
+``examples_per_sec``. ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
+synthetic scenarios with the (randomly initialised) model planning at every step.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ from mdiff_jax.model import network
 from mdiff_jax.planner import encode_and_condition, plan, plan_all_strategies
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
-_WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train"], "what to time")
+_WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train", "sim"], "what to time")
+_SIM_STEPS = flags.DEFINE_integer("sim_steps", 149, "sim: rollout length in 0.1 s steps")
 _REPEATS = flags.DEFINE_integer("repeats", 30, "timed calls (the median is reported)")
 _BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32)")
 
@@ -112,13 +114,32 @@ def benchmark_train(config, repeats: int, batch: int = 32) -> dict:
             "compile_s": compile_s, "augment": bool(config.train.augment), "dropout": True}
 
 
+def benchmark_sim(config, repeats: int, batch: int = 16, num_steps: int = 149) -> dict:
+    import tempfile
+
+    from mdiff_jax.data.synthetic import write_dataset
+    from mdiff_jax.sim import rollout, scenario
+
+    params = network.init_params(config, jax.random.key(0))
+    with tempfile.TemporaryDirectory() as tmp:
+        write_dataset(tmp, batch, seed=0, data_config=config.data)
+        raw, _ = scenario.load_dir(tmp, batch)
+    scenarios = [scenario.from_scene(s) for s in raw]
+    result = rollout.sim_seconds_per_wall_second(
+        rollout.model_planner(params, config), scenario.stack(scenarios), data_config=config.data,
+        current=int(scenarios[0]["current_index"]), num_steps=num_steps, plan_interval=1, repeats=max(1, repeats))
+    return {"what": "sim", "num_steps": num_steps, "plan_interval": 1, **result}
+
+
 def main(argv):
     del argv
     config = _CONFIG.value
     if _WHAT.value == "plan":
         result = benchmark_plan(config, _REPEATS.value, _BATCH.value or 1)
-    else:
+    elif _WHAT.value == "train":
         result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
+    else:
+        result = benchmark_sim(config, _REPEATS.value, _BATCH.value or 16, _SIM_STEPS.value)
     result["device"] = jax.devices()[0].device_kind
     print(json.dumps(result))
 
