@@ -22,7 +22,8 @@ from mdiff_jax.eval import closed_loop
 from mdiff_jax.sim import rollout, scenario
 from mdiff_jax.training.run_dir import load_params
 
-_MODE = flags.DEFINE_enum("mode", "closed_loop", ["closed_loop"], "evaluation mode (open_loop: to be added)")
+_MODE = flags.DEFINE_enum("mode", "closed_loop", ["closed_loop", "open_loop"],
+                          "closed_loop: nuPlan-style score (Table 2); open_loop: motion statistics (Table 1)")
 _AGENTS = flags.DEFINE_enum("agents", "nonreactive", ["nonreactive", "reactive"], "CLS-NR or CLS-R agents")
 _WORKDIR = flags.DEFINE_string("workdir", None, "pre-training workdir (config.json + checkpoints/)")
 _RANDOM_INIT = flags.DEFINE_string("random_init_config", None, "config file: plan with random parameters instead")
@@ -132,10 +133,31 @@ def closed_loop_main():
     print(markdown_table(result))
 
 
+def open_loop_main():
+    from mdiff_jax.data.loader import SceneDataset
+    from mdiff_jax.eval import open_loop
+
+    if bool(_WORKDIR.value) == bool(_RANDOM_INIT.value):
+        raise app.UsageError("give exactly one of --workdir and --random_init_config")
+    if not _DATA.value or not _OUT.value:
+        raise app.UsageError("--data and --out are required")
+    config, params = load_model(_WORKDIR.value) if _WORKDIR.value else random_model(_RANDOM_INIT.value)
+    dataset = SceneDataset(_DATA.value, config.data)
+    result = open_loop.evaluate_open_loop(config, params, dataset, num=_NUM.value, batch_size=_BATCH.value,
+                                          seed=_SEED.value)
+    out = Path(_OUT.value)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    out.with_suffix(".md").write_text(open_loop.table1_markdown(result))
+    print(open_loop.table1_markdown(result))
+
+
 def main(argv):
     del argv
     if _MODE.value == "closed_loop":
         closed_loop_main()
+    else:
+        open_loop_main()
 
 
 if __name__ == "__main__":

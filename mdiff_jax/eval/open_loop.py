@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mdiff_jax.data.loader import SceneDataset, read_batch
-from mdiff_jax.planner import plan
+from mdiff_jax.model.network import strategy_names
+from mdiff_jax.planner import plan, plan_all_strategies
+from mdiff_jax.rl import rewards
 
 
 def constant_velocity_plan(ego_current_state: jax.Array, future_len: int, dt: float = 0.1) -> jax.Array:
@@ -44,3 +46,72 @@ def ego_ade(config, params, dataset: SceneDataset, batch_size: int = 16, seed: i
     return {"model": float(np.concatenate(model_ade).mean()),
             "constant_velocity": float(np.concatenate(cv_ade).mean()),
             "num_scenes": len(dataset)}
+
+
+# Paper Table 1 columns (speed bins: low 0-10, mid 10-20, high > 20 m/s), plus accuracy and safety of the plan.
+TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde",
+                  "collision_rate", "offroad_rate")
+
+
+def expert_trajectory(scene) -> jax.Array:
+    """The logged ego future as (x, y, cos h, sin h): [B, F, 4]."""
+    future = jnp.asarray(scene["ego_agent_future"])
+    return jnp.concatenate([future[..., :2], jnp.cos(future[..., 2:]), jnp.sin(future[..., 2:])], axis=-1)
+
+
+def trajectory_statistics(trajectory: jax.Array, expert: jax.Array, scene,
+                          settings: rewards.RewardSettings = rewards.RewardSettings()) -> dict[str, jax.Array]:
+    """Table 1 statistics of one ego trajectory [F, 4] against the expert [F, 4] in one (unbatched) raw scene.
+
+    Motion terms are per-trajectory means of the finite-difference speed, |acceleration| and |jerk| from the
+    current state (the reward module's kinematics, so rewards and tables measure the same thing); the speed shares
+    count waypoints; collision and off-road are 0/1 per trajectory (any step).
+    """
+    kin = rewards.kinematics(trajectory, scene, settings)
+    speed = kin["speed"]
+    ade, fde = displacement_errors(trajectory[None, :, :2], expert[None, :, :2])
+    return {
+        "velocity": jnp.mean(speed),
+        "acceleration": jnp.mean(jnp.abs(kin["accel"])),
+        "jerk": jnp.mean(jnp.abs(kin["jerk"])),
+        "low_speed_pct": 100.0 * jnp.mean(speed <= 10.0),
+        "mid_speed_pct": 100.0 * jnp.mean((speed > 10.0) & (speed <= 20.0)),
+        "high_speed_pct": 100.0 * jnp.mean(speed > 20.0),
+        "ade": ade[0],
+        "fde": fde[0],
+        "collision_rate": 100.0 * rewards.collision(trajectory, scene, settings).value,
+        "offroad_rate": 100.0 * (rewards.off_road(trajectory, scene, settings).value > 0),
+    }
+
+
+def evaluate_open_loop(config, params, dataset: SceneDataset, num: int | None = None, batch_size: int = 16,
+                       seed: int = 0) -> dict:
+    """Paper Table 1 on ``dataset``: every strategy head's plan and the expert's logged future, averaged over scenes.
+
+    All heads plan from one encoding and one shared initial noise per batch (``plan_all_strategies``); rates and
+    speed shares are percentages. Returns ``{"num_scenes", "strategies": {name: {column: value}}, "expert": {...}}``.
+    """
+    names = strategy_names(config)
+    num = len(dataset) if num is None else min(num, len(dataset))
+    all_heads = jax.jit(functools.partial(plan_all_strategies, config=config))
+    stats = jax.jit(jax.vmap(trajectory_statistics))
+    totals = {name: {c: 0.0 for c in TABLE1_COLUMNS} for name in names + ("expert",)}
+    for start in range(0, num, batch_size):
+        batch = read_batch(dataset, range(start, min(start + batch_size, num)))
+        scene = {k: jnp.asarray(v) for k, v in batch.items()}
+        expert = expert_trajectory(scene)
+        plans = all_heads(params, scene, jax.random.fold_in(jax.random.key(seed), start // batch_size))
+        for name, trajectory in zip(names + ("expert",), list(plans[:, :, 0]) + [expert]):
+            for column, values in stats(trajectory, expert, scene).items():
+                totals[name][column] += float(jnp.sum(values))
+    averaged = {name: {c: v / num for c, v in columns.items()} for name, columns in totals.items()}
+    return {"num_scenes": num, "strategies": {n: averaged[n] for n in names}, "expert": averaged["expert"]}
+
+
+def table1_markdown(result: dict) -> str:
+    """The open-loop result as a Markdown table like the paper's Table 1 (plus accuracy and safety columns)."""
+    rows = dict(result["strategies"], expert=result["expert"])
+    lines = [f"Open loop, {result['num_scenes']} scenes; m/s, m/s^2, m/s^3, %, m", "",
+             "| head | " + " | ".join(TABLE1_COLUMNS) + " |", "|---|" + "---|" * len(TABLE1_COLUMNS)]
+    lines += [f"| {name} | " + " | ".join(f"{row[c]:.2f}" for c in TABLE1_COLUMNS) + " |" for name, row in rows.items()]
+    return "\n".join(lines) + "\n"

@@ -152,7 +152,7 @@ def _unit_heading(plan: Array) -> Array:
     return jnp.where(n > 0, cs / jnp.where(n > 0, n, 1.0), jnp.array([1.0, 0.0], cs.dtype))
 
 
-def _kinematics(plan: Array, scene: Mapping[str, Array], s: RewardSettings) -> dict[str, Array]:
+def kinematics(plan: Array, scene: Mapping[str, Array], s: RewardSettings) -> dict[str, Array]:
     """Speed [F], longitudinal acceleration [F], jerk [F - 1], yaw rate [F] by finite differences from the current
     state (``ego_current_state``: x, y, cos, sin, vx, vy)."""
     ego = jnp.asarray(scene["ego_current_state"], plan.dtype)
@@ -252,22 +252,22 @@ def _always(value: Array) -> MetricResult:
 
 def velocity(plan, scene, s: RewardSettings) -> MetricResult:
     """Average speed, m/s."""
-    return _always(jnp.mean(_kinematics(plan, scene, s)["speed"]))
+    return _always(jnp.mean(kinematics(plan, scene, s)["speed"]))
 
 
 def acceleration(plan, scene, s: RewardSettings) -> MetricResult:
     """Average absolute longitudinal acceleration (speed derivative), m/s^2."""
-    return _always(jnp.mean(jnp.abs(_kinematics(plan, scene, s)["accel"])))
+    return _always(jnp.mean(jnp.abs(kinematics(plan, scene, s)["accel"])))
 
 
 def jerk(plan, scene, s: RewardSettings) -> MetricResult:
     """Average absolute longitudinal jerk, m/s^3 (F - 1 values: derivative of the plan's own accelerations)."""
-    return _always(jnp.mean(jnp.abs(_kinematics(plan, scene, s)["jerk"])))
+    return _always(jnp.mean(jnp.abs(kinematics(plan, scene, s)["jerk"])))
 
 
 def lateral_acceleration(plan, scene, s: RewardSettings) -> MetricResult:
     """Average absolute lateral acceleration speed x yaw rate, m/s^2."""
-    kin = _kinematics(plan, scene, s)
+    kin = kinematics(plan, scene, s)
     return _always(jnp.mean(jnp.abs(kin["speed"] * kin["yaw_rate"])))
 
 
@@ -328,7 +328,7 @@ def speeding(plan, scene, s: RewardSettings) -> MetricResult:
     lane_dist = jnp.min(jnp.where(seg["valid"][None], dist2, jnp.inf), axis=2)
     nearest = jnp.argmin(jnp.where(has_limit[None], lane_dist, jnp.inf), axis=1)
     limit = jnp.asarray(scene["lanes_speed_limit"], plan.dtype)[:, 0][nearest]
-    excess = jnp.maximum(_kinematics(plan, scene, s)["speed"] - limit, 0.0)
+    excess = jnp.maximum(kinematics(plan, scene, s)["speed"] - limit, 0.0)
     valid = jnp.any(has_limit)
     return MetricResult(jnp.where(valid, jnp.mean(excess), 0.0), valid)
 

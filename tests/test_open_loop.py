@@ -1,0 +1,58 @@
+"""Open-loop statistics (paper Table 1 columns) on hand-built trajectories, and the evaluation over heads."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from conftest import random_scene
+from mdiff_jax.data import io
+from mdiff_jax.data.loader import SceneDataset
+from mdiff_jax.eval import open_loop
+from mdiff_jax.model import network
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.configs.micro import get_config  # noqa: E402
+
+
+def _straight(speed: float, steps: int = 80) -> jnp.ndarray:
+    x = speed * 0.1 * jnp.arange(1, steps + 1, dtype=jnp.float32)
+    return jnp.stack([x, jnp.zeros_like(x), jnp.ones_like(x), jnp.zeros_like(x)], -1)
+
+
+def test_constant_speed_statistics_are_exact(small_cfg):
+    scene = {k: jnp.asarray(v) for k, v in random_scene(np.random.default_rng(0), small_cfg).items()}
+    scene["ego_current_state"] = jnp.asarray([0, 0, 1, 0, 15.0, 0, 0, 0, 0, 0], jnp.float32)
+    scene["static_objects"] = jnp.zeros_like(scene["static_objects"])
+    scene["neighbor_agents_future"] = jnp.zeros_like(scene["neighbor_agents_future"])
+    steps = small_cfg.future_len
+    plan = _straight(15.0, steps)
+    stats = open_loop.trajectory_statistics(plan, plan, scene)
+    np.testing.assert_allclose(float(stats["velocity"]), 15.0, rtol=1e-5)
+    assert float(stats["acceleration"]) < 1e-3 and float(stats["jerk"]) < 1e-2
+    assert float(stats["mid_speed_pct"]) == 100.0 and float(stats["low_speed_pct"]) == 0.0
+    assert float(stats["ade"]) == 0.0 and float(stats["fde"]) == 0.0
+    slower = open_loop.trajectory_statistics(_straight(5.0, steps), plan, scene)
+    np.testing.assert_allclose(float(slower["fde"]), 10.0 * 0.1 * steps, rtol=1e-5)  # 10 m/s slower
+    assert float(slower["low_speed_pct"]) == 100.0
+
+
+def test_evaluate_open_loop_reports_every_head_and_the_expert(tmp_path):
+    config = get_config()
+    config.model.strategies = ("base", "aggressive")
+    rng = np.random.default_rng(1)
+    for i in range(5):
+        io.save_scene(tmp_path / f"s{i}.npz", random_scene(rng, config.data), config.data)
+    params = network.init_params(config, jax.random.key(0))
+    result = open_loop.evaluate_open_loop(config, params, SceneDataset(tmp_path, config.data), batch_size=2)
+    assert result["num_scenes"] == 5 and set(result["strategies"]) == {"base", "aggressive"}
+    for row in list(result["strategies"].values()) + [result["expert"]]:
+        assert set(row) == set(open_loop.TABLE1_COLUMNS)
+        assert all(np.isfinite(v) for v in row.values())
+    assert result["expert"]["ade"] == 0.0
+    table = open_loop.table1_markdown(result)
+    assert "| aggressive |" in table and "| expert |" in table
