@@ -123,3 +123,17 @@ def test_four_device_data_parallel_matches_one_device(tmp_path, micro_data):
     losses = [[json.loads(line)["loss"] for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
               for name in ("one", "four")]
     np.testing.assert_allclose(losses[1], losses[0], rtol=2e-4, atol=1e-5)
+
+
+def test_restart_after_a_kill_before_the_first_checkpoint(tmp_path, micro_data):
+    run = tmp_path / "run"
+    _run(run, micro_data, "--config.train.num_steps=2")
+    import shutil
+
+    shutil.rmtree(run / "checkpoints")  # as if killed before its first checkpoint
+    (run / "summary.json").unlink()
+    with (run / "metrics.jsonl").open("a") as f:
+        f.write('{"step": 1, "loss": 99.0}\n')
+    _run(run, micro_data, "--config.train.num_steps=2")
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2]

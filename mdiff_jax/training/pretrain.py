@@ -106,10 +106,15 @@ def prepare_data(config, workdir: Path) -> RunData:
     return RunData(SceneDataset(train_dir, data), SceneDataset(eval_dir, data))
 
 
-def _check_workdir(config, workdir: Path, resuming: bool) -> None:
-    """Refuses to write into a workdir that holds anything but a run of this config."""
+def _check_workdir(config, workdir: Path) -> None:
+    """Refuses to write into a workdir that holds anything but a run of this config.
+
+    A workdir with our ``config.json`` is ours: it must match in ``model``, ``data`` and ``diffusion`` (the run is
+    resumed, or restarted if it was killed before its first checkpoint). A workdir without one may hold only what a
+    run writes before that file (the generated ``data``).
+    """
     saved = workdir / CONFIG_FILE
-    if resuming and saved.exists():
+    if saved.exists():
         before = json.loads(saved.read_text())
         now = json.loads(config.to_json())
         for block in ("model", "data", "diffusion"):
@@ -119,12 +124,10 @@ def _check_workdir(config, workdir: Path, resuming: bool) -> None:
                 raise ValueError(f"{saved}: the run in this workdir has a different {block} config "
                                  f"({', '.join(f'{block}.{k}' for k in diff)}); use a new --workdir")
         return
-    if not resuming:
-        ours = {CONFIG_FILE, "data", "checkpoints"}
-        foreign = sorted(p.name for p in workdir.iterdir() if p.name not in ours) if workdir.exists() else []
-        if foreign:
-            raise FileExistsError(f"{workdir} already holds {', '.join(foreign)} but no checkpoint to resume: "
-                                  "refusing to overwrite; choose another --workdir")
+    foreign = sorted(p.name for p in workdir.iterdir() if p.name not in ("data", "checkpoints"))
+    if foreign:
+        raise FileExistsError(f"{workdir} already holds {', '.join(foreign)} but no run of ours: "
+                              "refusing to overwrite; choose another --workdir")
 
 
 def to_host(tree):
@@ -138,7 +141,7 @@ def train_and_evaluate(config, workdir) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     checkpointer = ckpt.Checkpointer(workdir, config.train.keep_checkpoints, config.train.async_checkpoints)
     resuming = checkpointer.latest_step() is not None
-    _check_workdir(config, workdir, resuming)
+    _check_workdir(config, workdir)
     (workdir / CONFIG_FILE).write_text(config.to_json(indent=2) + "\n")
 
     run_data = prepare_data(config, workdir)
@@ -163,6 +166,8 @@ def train_and_evaluate(config, workdir) -> dict:
         state = jax.device_put(state, replicated)
         metrics_log.truncate_after(step)
         logging.info("resumed from %s at step %d", checkpointer.directory / str(step), step)
+    else:
+        metrics_log.truncate_after(0)  # lines of a run killed before its first checkpoint
     start_step = int(state["step"])
     position = DataPosition(int(state["data_position"]["epoch"]), int(state["data_position"]["index"]))
 
