@@ -61,8 +61,7 @@ def benchmark_plan(config, repeats: int, batch: int = 1) -> dict:
     if len(config.model.strategies) == 1:
         config = config.copy_and_resolve_references()
         config.model.strategies = DEFAULT_STRATEGIES
-    params = network.init_params(config, jax.random.key(0))
-    params = jax.tree.map(lambda p: p + 0.01 * jnp.sin(jnp.arange(p.size, dtype=p.dtype).reshape(p.shape)), params)
+    params = network.random_params(config)
     scene = {k: jnp.asarray(v) for k, v in dense_scene(config, batch).items()}
     rng = jax.random.key(1)
 

@@ -52,18 +52,6 @@ all_heads_jit = jax.jit(lambda p, c, x, t: network.denoise_all_heads(p, CFG, c, 
 apply_head_jit = jax.jit(network.apply_head)
 
 
-def random_params(config, seed: int):
-    """Reference-fixture-like random weights (every layer non-zero, every head different), built in numpy."""
-    rng = np.random.default_rng(seed)
-    flat = {}
-    for path, leaf in traverse_util.flatten_dict(network.abstract_params(config)).items():
-        shape = tuple(leaf.shape)
-        if len(shape) == 2 and path[-1] != "embedding":
-            value = rng.normal(size=shape) / np.sqrt(shape[0])
-        else:
-            value = 0.1 * rng.normal(size=shape) + (1.0 if path[-1] == "scale" else 0.0)
-        flat[path] = value.astype(np.float32)
-    return jax.device_put(traverse_util.unflatten_dict(flat))
 
 
 def padded_scenes(seed: int = 0) -> dict[str, np.ndarray]:
@@ -106,7 +94,7 @@ INVALID_AGENTS, INVALID_LANES = slice(7, None), slice(40, 55)
 
 @pytest.fixture(scope="module")
 def params():
-    return random_params(CFG, seed=1)
+    return network.random_params(CFG, seed=1)
 
 
 @pytest.fixture(scope="module")

@@ -41,13 +41,7 @@ def toy_config(ratio: str) -> ml_collections.ConfigDict:
 def random_params(config, seed: int = 0):
     """Random weights everywhere (a fresh adaLN-Zero head would output x0 = 0 for every noise: degenerate groups),
     then the pre-trained-head copy of M-Diffusion (``replicate_head``)."""
-    rng = np.random.default_rng(seed)
-    flat = {}
-    for path, leaf in traverse_util.flatten_dict(network.abstract_params(config)).items():
-        shape = tuple(leaf.shape)
-        scale = 1.0 / np.sqrt(shape[0]) if len(shape) == 2 and path[-1] != "embedding" else 0.1
-        flat[path] = (scale * rng.normal(size=shape) + (path[-1] == "scale")).astype(np.float32)
-    return network.replicate_head(traverse_util.unflatten_dict(flat), config, "base")
+    return network.replicate_head(network.random_params(config, seed), config, "base")
 
 
 def toy_scenes(config, batch: int = B, seed: int = 0) -> dict:

@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
-from flax import traverse_util
 
 from mdiff_jax.config import get_base_config
 from mdiff_jax.model import network
@@ -28,18 +27,6 @@ _REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per variant and round
 _SOLVER_CALLS = 11  # DPM-Solver++ 2M, 10 steps + denoise-to-zero
 
 
-def random_params(config, seed: int = 0):
-    """Weights with every layer non-zero (a fresh init has zero adaLN / output layers)."""
-    rng = np.random.default_rng(seed)
-    flat = {}
-    for path, leaf in traverse_util.flatten_dict(network.abstract_params(config)).items():
-        shape = tuple(leaf.shape)
-        if len(shape) == 2 and path[-1] != "embedding":
-            value = rng.normal(size=shape) / np.sqrt(shape[0])
-        else:
-            value = 0.1 * rng.normal(size=shape) + (1.0 if path[-1] == "scale" else 0.0)
-        flat[path] = value.astype(np.float32)
-    return jax.device_put(traverse_util.unflatten_dict(flat))
 
 
 def random_scene(config, seed: int = 0) -> dict:
@@ -69,7 +56,7 @@ def time_interleaved(functions: dict, rounds: int, repeats: int) -> dict:
 
 def build(config):
     """The timed functions and their arguments."""
-    params, scene = random_params(config), random_scene(config)
+    params, scene = network.random_params(config), random_scene(config)
     encode = jax.jit(lambda p, s: network.encode(p, config, s))
     condition = jax.jit(lambda p, e: network.precompute_condition(p, config, e))
     denoise = jax.jit(lambda p, c, x, t, sid: network.denoise(p, config, c, x, t, sid))

@@ -341,6 +341,25 @@ def init_params(config, rng: jax.Array) -> dict:
     return params if traced else jax.device_put(params)
 
 
+def random_params(config, seed: int = 0) -> dict:
+    """Weights with every layer non-zero and every head different (for tests and benchmarks).
+
+    A fresh :func:`init_params` has zero adaLN modulations and output layers (adaLN-Zero), which hides bugs and makes
+    every head predict x0 = 0. Like the reference fixtures: Linear kernels N(0, 1/fan_in), everything else
+    0.1 N(0, 1), LayerNorm scales around 1. Built in numpy, so nothing compiles.
+    """
+    rng = np.random.default_rng(seed)
+    flat = {}
+    for path, leaf in traverse_util.flatten_dict(abstract_params(config)).items():
+        shape = tuple(leaf.shape)
+        if len(shape) == 2 and path[-1] != "embedding":
+            value = rng.normal(size=shape) / np.sqrt(shape[0])
+        else:
+            value = 0.1 * rng.normal(size=shape) + (1.0 if path[-1] == "scale" else 0.0)
+        flat[path] = value.astype(np.float32)
+    return jax.device_put(traverse_util.unflatten_dict(flat))
+
+
 def count_params(params) -> int:
     """Number of scalars in a parameter tree (works on abstract trees too)."""
     return sum(int(x.size) for x in jax.tree.leaves(params))
