@@ -19,7 +19,7 @@ from mdiff_jax.config import get_base_config
 from mdiff_jax.convert import load_reference_params
 from mdiff_jax.model import network
 from mdiff_jax.model.encoder import FusionEncoder
-from mdiff_jax.model.layers import DropPath
+from mdiff_jax.model.layers import Dropout, DropPath, bernoulli_mask, hashed_bits
 
 PARITY_TOL = 1e-4
 
@@ -394,6 +394,37 @@ def test_drop_path_drops_whole_samples():
     assert (per_sample.min(axis=1) == per_sample.max(axis=1)).all()  # one decision per sample
     assert abs((per_sample[:, 0] == 0).mean() - 0.25) < 0.03
     np.testing.assert_array_equal(np.asarray(DropPath(0.25).apply({}, x, train=False)), np.asarray(x))
+
+
+def test_hashed_dropout_mask_statistics():
+    """The counter-hash mask keeps elements with the requested probability, independently of their neighbours and
+    of the leading / trailing axes, differs between keys, and repeats for the same key."""
+    shape = (64, 50, 40)
+    key = jax.random.key(3)
+    mask = np.asarray(bernoulli_mask(key, 0.9, shape))
+    n = mask.size
+    assert abs(mask.mean() - 0.9) < 4 * np.sqrt(0.09 / n)
+    for axis in range(3):  # no drift along any axis
+        per_slice = mask.mean(axis=tuple(a for a in range(3) if a != axis))
+        assert np.abs(per_slice - 0.9).max() < 6 * np.sqrt(0.09 * shape[axis] / n)
+    flat = mask.ravel().astype(np.float64) - mask.mean()
+    for lag in (1, 40, 2000):  # neighbours along the last, middle and first axes
+        assert abs((flat[:-lag] * flat[lag:]).mean() / flat.var()) < 0.02
+    np.testing.assert_array_equal(mask, np.asarray(bernoulli_mask(key, 0.9, shape)))
+    other = np.asarray(bernoulli_mask(jax.random.key(4), 0.9, shape))
+    assert abs((mask == other).mean() - (0.9**2 + 0.1**2)) < 0.01  # independent masks agree at chance level
+    bits = np.asarray(hashed_bits(key, (200_000,)))
+    for bit in (0, 13, 31):
+        assert abs(((bits >> bit) & 1).mean() - 0.5) < 0.01
+
+
+def test_dropout_module_semantics():
+    x = jnp.full((300, 200), 2.0)
+    out = np.asarray(Dropout(0.2).apply({}, x, train=True, rngs={"dropout": jax.random.key(0)}))
+    assert set(np.unique(out)) <= {np.float32(0.0), np.float32(2.0) / np.float32(0.8)}
+    assert abs(out.mean() - 2.0) < 0.03  # inverted dropout keeps the expectation
+    np.testing.assert_array_equal(np.asarray(Dropout(0.2).apply({}, x, train=False)), np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(Dropout(1.0).apply({}, x, train=True, rngs={"dropout": jax.random.key(0)})), 0.0)
 
 
 def test_dropout_only_in_training(params, scenes):

@@ -8,7 +8,8 @@ Every layer here reproduces the numerics of the module the reference Diffusion P
 * :class:`Mlp` is ``timm.layers.Mlp`` (fc1 -> GELU -> dropout -> fc2 -> dropout);
 * :class:`MultiHeadAttention` is ``torch.nn.MultiheadAttention(batch_first=True)`` with its packed q/k/v projection
   and boolean ``key_padding_mask`` (True = ignore that key);
-* :class:`DropPath` is ``timm.layers.DropPath`` (per-sample residual-branch drop, survivors scaled by 1/(1-p)).
+* :class:`DropPath` is ``timm.layers.DropPath`` (per-sample residual-branch drop, survivors scaled by 1/(1-p));
+* :class:`Dropout` is ``torch.nn.Dropout`` (inverted dropout), with masks from a counter-based hash.
 
 Dropout convention for the whole model: modules take ``train: bool``; with ``train=True`` and a rate > 0 they draw
 from the ``'dropout'`` rng collection; with ``train=False`` they are the identity, so evaluation is deterministic and
@@ -145,12 +146,66 @@ class Mlp(nn.Module):
         """
         x = Linear(self.hidden_features, self.axis, name="fc1")(x)
         x = gelu(x, approximate=self.approximate_gelu)
-        x = nn.Dropout(self.dropout_rate, deterministic=not train)(x)
+        x = Dropout(self.dropout_rate)(x, train)
         fc2 = Linear(self.out_features, self.axis, name="fc2")
         if mean_axis is not None and not (train and self.dropout_rate > 0.0):
             return fc2(mean_over_axis(x, mean_axis))
-        x = nn.Dropout(self.dropout_rate, deterministic=not train)(fc2(x))
+        x = Dropout(self.dropout_rate)(fc2(x), train)
         return x if mean_axis is None else mean_over_axis(x, mean_axis)
+
+
+def _murmur3_finalizer(h: jax.Array) -> jax.Array:
+    """MurmurHash3's 32-bit avalanche (``fmix32``): every input bit flips each output bit with probability ~1/2."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def hashed_bits(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """Uniform uint32 bits of ``shape``: a hash of each element's linear index and two words drawn from ``key``.
+
+    A counter-based generator (the idea of Philox / Threefry, with a cheaper round function): the bits of element i
+    are fmix32(fmix32(i * phi + s0) ^ s1), with phi the 32-bit golden-ratio constant and (s0, s1) from
+    ``jax.random.bits(key)``. It is an elementwise function of an iota, so XLA fuses it into the consumer; on
+    XLA:CPU a dropout mask costs about one pass over the activations instead of the ~20 passes of
+    ``jax.random.bernoulli`` (threefry), which made dropout a third of the paper-size train step. Indices wrap
+    modulo 2^32, so tensors above 4G elements would repeat the mask (far beyond any activation here).
+    """
+    seed = jax.random.bits(key, (2,), jnp.uint32)
+    index = jnp.zeros(shape, jnp.uint32)
+    stride = 1
+    for axis in reversed(range(len(shape))):
+        index = index + jax.lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride % 2**32)
+        stride *= shape[axis]
+    return _murmur3_finalizer(_murmur3_finalizer(index * jnp.uint32(0x9E3779B9) + seed[0]) ^ seed[1])
+
+
+def bernoulli_mask(key: jax.Array, keep_prob: float, shape: tuple[int, ...]) -> jax.Array:
+    """Boolean mask, True with probability ``keep_prob`` (to within 2^-32), from :func:`hashed_bits`."""
+    threshold = min(int(round(keep_prob * 2.0**32)), 2**32 - 1)
+    return hashed_bits(key, shape) < jnp.uint32(threshold)
+
+
+class Dropout(nn.Module):
+    """``torch.nn.Dropout(rate)``: zero each element with probability ``rate``, scale survivors by 1/(1 - rate).
+
+    Same semantics as ``flax.linen.Dropout`` (rng collection ``'dropout'``, identity when not training); the mask
+    comes from :func:`bernoulli_mask` rather than ``jax.random.bernoulli``, for speed (see :func:`hashed_bits`).
+    """
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        if not train or self.rate == 0.0:
+            return x
+        if self.rate >= 1.0:
+            return jnp.zeros_like(x)
+        keep_prob = 1.0 - self.rate
+        keep = bernoulli_mask(self.make_rng("dropout"), keep_prob, x.shape)
+        return jnp.where(keep, x / jnp.asarray(keep_prob, x.dtype), jnp.zeros((), x.dtype))
 
 
 class DropPath(nn.Module):
@@ -216,7 +271,7 @@ class MultiHeadAttention(nn.Module):
         self.kv_kernel = self.param("kv_kernel", packed_in_proj_init(d), (d, 2 * d))
         self.kv_bias = self.param("kv_bias", zeros, (2 * d,))
         self.out_proj = linear(d)
-        self.attention_dropout = nn.Dropout(self.dropout_rate)
+        self.attention_dropout = Dropout(self.dropout_rate)
 
     @property
     def head_dim(self) -> int:
@@ -262,7 +317,7 @@ class MultiHeadAttention(nn.Module):
             # A finite minimum instead of -inf: exp() still underflows to exactly 0 for masked keys.
             scores = jnp.where(key_padding_mask[:, None, None, :], jnp.finfo(scores.dtype).min, scores)
         weights = jax.nn.softmax(scores, axis=-1)
-        weights = self.attention_dropout(weights, deterministic=not train)
+        weights = self.attention_dropout(weights, train)
         out = jnp.swapaxes(weights @ values, -2, -3)  # [B, Lq, H, hd]
         return self.out_proj(out.reshape(out.shape[:-2] + (self.embed_dim,)))
 
