@@ -2,12 +2,16 @@ r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
 
     python -m experiments.benchmark --what=plan --config=experiments/configs/paper.py
     python -m experiments.benchmark --what=train --config=experiments/configs/paper.py
+    python -m experiments.benchmark --what=grpo --config=experiments/configs/tiny.py
 
 ``plan``: batch 1, every input slot valid, 10 solver steps: ``plan_ms`` (one strategy), ``plan_all_heads_ms`` (all
 K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. the head), ``compile_s`` (first
 ``plan`` call). ``train``: ``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, and
 ``examples_per_sec``. ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
-synthetic scenarios with the (randomly initialised) model planning at every step.
+synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
+GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts
+alone (one call, encoder included) and ``grpo_over_sampling``, the median per-round ratio of the two
+(``mdiff_jax.rl.grpo.benchmark``).
 """
 
 from __future__ import annotations
@@ -28,10 +32,10 @@ from mdiff_jax.model import network
 from mdiff_jax.planner import encode_and_condition, plan, plan_all_strategies
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
-_WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train", "sim"], "what to time")
+_WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train", "sim", "grpo"], "what to time")
 _SIM_STEPS = flags.DEFINE_integer("sim_steps", 149, "sim: rollout length in 0.1 s steps")
 _REPEATS = flags.DEFINE_integer("repeats", 30, "timed calls (the median is reported)")
-_BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32)")
+_BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32, sim: 16, grpo: 8)")
 
 
 def dense_scene(config, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -130,6 +134,23 @@ def benchmark_sim(config, repeats: int, batch: int = 16, num_steps: int = 149) -
     return {"what": "sim", "num_steps": num_steps, "plan_interval": 1, **result}
 
 
+def benchmark_grpo(config, repeats: int, batch: int = 8) -> dict:
+    from mdiff_jax.rl import grpo
+    from mdiff_jax.rl.config import with_grpo
+
+    config = with_grpo(config)
+    if len(config.model.strategies) == 1:
+        config.model.strategies = DEFAULT_STRATEGIES
+    params = network.random_params(config)
+    scenes = {k: jnp.asarray(v) for k, v in dense_scene(config, batch).items()}
+    result = grpo.benchmark(config, config.model.strategies[1], params, scenes, repeats=repeats)
+    return {"what": "grpo", "batch": batch, "group_size": int(config.grpo.group_size), "ratio": config.grpo.ratio,
+            "mc_samples": int(config.grpo.mc_samples), "mc_resim_steps": int(config.grpo.mc_resim_steps),
+            "grpo_step_ms": result["grpo_step_ms"], "sampling_ms": result["sampling_ms"],
+            "grpo_over_sampling": result["step_over_sampling"],
+            "grpo_over_sequential_sampling": result["step_over_sequential_sampling"]}
+
+
 def main(argv):
     del argv
     config = _CONFIG.value
@@ -137,6 +158,8 @@ def main(argv):
         result = benchmark_plan(config, _REPEATS.value, _BATCH.value or 1)
     elif _WHAT.value == "train":
         result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
+    elif _WHAT.value == "grpo":
+        result = benchmark_grpo(config, min(_REPEATS.value, 7), _BATCH.value or 8)
     else:
         result = benchmark_sim(config, _REPEATS.value, _BATCH.value or 16, _SIM_STEPS.value)
     result["device"] = jax.devices()[0].device_kind
