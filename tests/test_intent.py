@@ -263,8 +263,11 @@ def test_shipped_data_sizes_and_independence():
     texts = {example.text.lower() for example in train}
     texts |= {example.text.lower() for example in dataset.load_labelled(dataset.DEV_PATH)}
     assert not texts & {example.text.lower() for example in heldout}
+    blind = dataset.load_labelled(dataset.BLIND_V2_PATH)
+    assert len(blind) >= 150 and {example.strategy for example in blind} == set(DEFAULT_STRATEGIES)
+    assert not (texts | {example.text.lower() for example in heldout}) & {example.text.lower() for example in blind}
     written_here = [utterance for utterance, _ in MEANINGS + NEGATIONS + CONTRASTS] + SAFETY_BEATS_HURRY
-    texts |= {example.text.lower() for example in heldout}
+    texts |= {example.text.lower() for example in heldout} | {example.text.lower() for example in blind}
     assert not texts & {utterance.lower() for utterance in written_here}
 
 
@@ -343,9 +346,10 @@ def test_eval_intent_program_reports_bad_line(tmp_path):
     assert f"{data}:2" in result.stderr and result.stdout == ""
 
 
-@pytest.mark.skipif(not os.environ.get("MDIFF_INTENT_HELDOUT"), reason="set MDIFF_INTENT_HELDOUT=1 (embeds ~200)")
-def test_heldout_accuracy(embedding_backend):
+@pytest.mark.skipif(not os.environ.get("MDIFF_INTENT_HELDOUT"), reason="set MDIFF_INTENT_HELDOUT=1 (embeds ~400)")
+@pytest.mark.parametrize("path", [dataset.HELDOUT_PATH, dataset.BLIND_V2_PATH], ids=["heldout_v4", "blind_v2"])
+def test_heldout_accuracy(embedding_backend, path):
     from experiments import eval_intent  # pylint: disable=import-outside-toplevel
 
-    report = eval_intent.evaluate(dataset.load_labelled(dataset.HELDOUT_PATH), embedding_backend, DEFAULT_STRATEGIES)
+    report = eval_intent.evaluate(dataset.load_labelled(path), embedding_backend, DEFAULT_STRATEGIES)
     assert report["accuracy"] >= 0.96, report["errors"]

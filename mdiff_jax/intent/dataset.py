@@ -21,6 +21,8 @@ TRAIN_PATH = DATA_DIR / "intent_train.jsonl"
 HELDOUT_PATH = DATA_DIR / "intent_heldout.jsonl"
 # Used during development for error analysis and model selection (never trained on); see data/README.md.
 DEV_PATH = DATA_DIR / "intent_dev.jsonl"
+# A second blind set, written before the round-5 fixes and evaluated once after them; never trained on.
+BLIND_V2_PATH = DATA_DIR / "blind_v2.jsonl"
 
 
 class DatasetError(ValueError):

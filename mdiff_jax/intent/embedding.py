@@ -9,7 +9,8 @@ with the SHA-256 of the file it was trained on, so loading it never re-embeds th
 Why a blend. On its own the regression scored 0.82-0.89 on fresh held-out sets: mean-pooled sentence embeddings
 place "slow down" next to "speed up" and give bare destinations or small talk a vague preference. The transparent
 lexicon of :mod:`mdiff_jax.intent.keyword` is precise where it fires but silent on unseen wording (0.83-0.84).
-Blended, they scored 0.93-0.95 on the last two fresh sets. A clause with lexicon cues scores
+Blended, they scored 0.93-0.95 on the next two fresh sets, and 0.963 on the round-5 blind set
+(``data/blind_v2.jsonl``). A clause with lexicon cues scores
 ``w * lexicon + (1 - w) * embedding`` with ``w = LEXICON_WEIGHT`` for a strong cue (less for weak ones, in
 proportion to their weight); a clause without cues scores by the embedding alone, nudged towards "no preference"
 by ``NO_CUE_NONE_WEIGHT``. Every rationale shows both sources. ``EmbeddingBackend(lexicon_weight=0)`` gives the

@@ -54,7 +54,23 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
             r"make up (for )?(the )?(lost )?time|shave (some |a few )?(minutes|time)|save (some )?time|sooner",
             r"as soon as possible|asap|pronto|right away|immediately|urgent|urgently|urgency",
             r"emergency(?! (vehicles?|workers|services|crews?|lane))|emergency room|the er",
-            r"in labou?r|contractions|water broke|on call",
+            r"in labou?r|contractions|waters? (has |have )?(broke|broken)|gone into labou?r|on call",
+            # Emergencies (someone needs help now).
+            r"collapsed|heart attack|(had|having|has had) a (stroke|seizure|fit)|unconscious"
+            r"|(can not|not) breath(e|ing)|bleeding (badly|heavily|a lot|profusely)|overdose|allergic reaction"
+            r"|anaphyla\w*|medical emergency",
+            # Not there yet, or no time for something.
+            r"before (the \w+|they|he|she|everyone|everybody|my \w+|our \w+)"
+            r" (arrives?|gets? (there|in|here)|lands?|starts?|leaves?|goes (in|on))"
+            r"|(have to|need to|must|got to|supposed to) be (at|in|there)\b.*\b(by|before) ",
+            r"(if|when) (we|i) (are|am|get|arrive|turn up|show up) late"
+            r"|(need to|have to|got to|gotta|must|let us|let's) (move|get moving|get going)\b(?! (to|house|out|in))"
+            r"|no time (for|to)|nowhere near|(still|we are|i am) (\w+ )?(miles|ages|hours) (away|out|from)"
+            r"|still (across town|on the (motorway|highway|freeway|ring road|bypass)|stuck in)"
+            r"|(is|are) expecting (us|me)( (right )?now| any (minute|moment|second)| at| by| in)"
+            r"|(am|are|is) expected (at|by|in|there|for|right now|now)"
+            r"|just (pull out|merge|overtake|pass (it|them|him|her))"
+            r"|(are|is) (just |literally )?crawling|crawling along",
             # Deadlines of events and transport.
             r"(catch|make|miss|missing) (my|the|our|a|that|this) (\w+ )?"
             r"(flight|plane|train|bus|ferry|tram|coach|boat|shuttle)",
@@ -67,7 +83,8 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
             r" (in|at|soon)",
             r"(close|closes|shut|shuts|ends) (soon|in|at|early)"
             r"|before (it|they|the \w+) (closes?|shuts?|leaves?|starts?|ends?)",
-            r"(is|are) (starting|beginning|about to start)|(hours?|minutes?|an hour) ago|supposed to (be there|arrive)",
+            r"(is|are) (starting|beginning)(?! to\b)|(is|are) about to start|(hours?|minutes?|an hour) ago"
+            r"|supposed to (be there|arrive)",
             r"(be|been) there yesterday|(rushed|rushing) (into|to)|time pressure|no time to spare|there is no time",
             r"(got|have) no time|i am (so |really )?pressed|prioriti[sz]e (speed|time|arrival)|zip (along|through)",
             r"passing lane|fast lane|overtaking lane|more confidently|hang(ing)? around|lively",
@@ -81,7 +98,8 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
             r"must not be late|do not want to be late|(miss|missing) (the|my|our) (start|beginning|opening|kickoff"
             r"|connection|slot|appointment|deadline|window|turn)",
             # Asking for speed.
-            r"quick|quickly|quicker|quickest|fast(?! asleep)|faster|fastest|as fast as|speed (it |things )?up",
+            r"quick|quickly|quicker|quickest|fast(?! asleep)|faster|fastest|as fast as"
+            r"|speed (it |things |this |us |the car )?up",
             r"speedier|speedy|swift|swiftly|brisk|briskly|rapid|rapidly|hasten|haste|make haste|expedite",
             r"step on it|floor it|gun it|punch it|gas it|pedal to the (metal|floor)|foot down"
             r"|(hit|step on|give it) (the|some) gas",
@@ -117,7 +135,8 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
         WEAK: (
             r"meeting|appointment|interview|exam|flight|plane|train|schedule|ceremony|reservation|on time|right now",
             r"get going|speed(?! (bumps?|limit|camera))|soon|shortly|\d{1,2}:\d{2}|o'clock|noon|midnight|already",
-            r"presentation|keynote|deadline|shift|boss|client|hospital|waiting|in a (minute|moment)",
+            r"presentation|keynote|deadline|shift|boss|client|hospital|waiting|in a (minute|moment)|booking",
+            r"(is|are) expecting (us|me)",
             r"(there|arrive|be) by (\d+|noon|six|seven|eight|nine|ten|five|four|three|two)",
         ),
     },
@@ -140,7 +159,8 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
             r"|wet (road|roads|surface|asphalt|tarmac|cobblestones)",
             r"(flood|flooded|flooding)(?! (my|the|our) (kitchen|house|home|flat|basement|bathroom))|waterlogged"
             r"|standing water",
-            r"puddles|aquaplan\w*|hydroplan\w*|mud|muddy|gravel",
+            r"puddles|aquaplan\w*|hydroplan\w*|mud|muddy|gravel|unpaved|dirt (road|track)|loose stones"
+            r"|stones (keep )?flying",
             r"loose (chippings|stones|surface)|oil (slick|on the road)|spilled on the road|wet leaves|potholes",
             r"debris|fallen (tree|branch|rocks)|rockslide|landslide|road ?works|construction|workers|lane closures?",
             r"hairpin|switchback|cliff|ravine|steep|sharp bends|blind (bend|corner|summit)|mountain (road|pass)",
@@ -214,7 +234,10 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
     "comfortable": {
         STRONG: (
             # Pregnancy.
-            r"pregnant|pregnancy|expecting|expectant|trimester|months along|due (next|soon|date|any day|in)",
+            r"pregnant|pregnancy|expecting(?! (us|me|you|him|her|them|it|visitors|guests|company"
+            r"|a (call|delivery|package|parcel|visit|reply|text)|the|my|our|your|some|rain|snow|traffic|delays))"
+            r"|expectant|trimester"
+            r"|(months|weeks) (along|pregnant|gone)|due (next|soon|date|any day|in)",
             r"baby bump|baby on the way|morning sickness|bun in the oven|with child|mum-to-be|mom-to-be",
             # Motion sickness and feeling ill.
             r"carsick|car sick|motion sick\w*|travel sick\w*|seasick|airsick|nause\w*|queas\w*|sick|throw up",
@@ -265,6 +288,7 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
             r"|(had|after|from|post|recent|knee|back|hip|eye|heart|dental|oral) surgery",
             r"surgery (yesterday|last week|recently)|recovering|convalescing|tooth (pulled|out|extracted)",
             r"wisdom teeth|toothache|chemo|dialysis|arthritis|osteoporosis|frail|bad back|back (pain|hurts|is killing)",
+            r"(tonsils|appendix|gallbladder|tooth|teeth|stitches|cataracts?) (out|removed|taken out|pulled|done)",
             r"slipped disc|sciatica|hernia|kidney stones?|migraine|headache|head (hurts|is pounding)|pounding head",
             r"cramps|agony|whiplash|hip replacement|brittle|stiff (neck|back)|(neck|back) is (really |very )?stiff",
             r"(wrist|arm|leg|foot|ankle|ribs?|collarbone|hip|finger|toe|nose|jaw) is (broken|fractured|sprained)",
@@ -280,6 +304,9 @@ _LEXICON: dict[str, dict[float, tuple[str, ...]]] = {
             r"( (everything|key|what matters|the priority|all that matters))?$",
             r"jerky|jerk|jerking|jolt|jolts|jolting|lurch\w*|jarring|slam|abrupt|abruptly|sudden|suddenly",
             r"harsh|harshly|brake (so |too )?hard|braking (so |too )?hard|sharp (turns|corners)|sharply|bumps",
+            r"accelerat\w* (so |too |that |really )(hard|fast|quickly|sharply|suddenly|aggressively)"
+            r"|(do not|never|stop|no|avoid) (\w+ )?(accelerat\w*|brak\w*) (so |too |that )?(hard|harshly|sharply"
+            r"|suddenly)",
             r"bumpy|rough|throwing (us|me) around|stop-start|stop and go|butter|feather|floating on air|magic carpet",
             r"kid gloves|carrying eggs|herky-jerky|jolty|bouncy|wobbly|swaying|gently does it",
         ),
@@ -317,22 +344,30 @@ _FAST_BEHAVIOUR = (
 )
 # Driving-slowly cues that, when forbidden, ask for pace.
 _SLOW_BEHAVIOUR = (
-    r"crawl|crawling|dawdle|dawdling|hang back|hanging back|hesitate|hesitating|hesitant|wait so long|waiting|slow"
+    r"crawl|crawling|dawdle|dawdling|hang back|hanging back|hesitate|hesitating|hesitant|wait so long|waiting|wait|slow"
     r"|slowly|timid|driv(e|ing) like a (grandma|granny|learner|snail)|be so (careful|cautious)|hold(ing)? back"
     r"|yield(ing)?|giv(e|ing) way|letting (every|all|other)? ?(cars?|everyone|them|people) (go|in|ahead|pass|through)"
-    r"|drag(ging)? (your|our) (heels|feet)|passive"
+    r"|drag(ging)? (your|our) (heels|feet)|passive|lett?(ing)? (\w+ ){0,2}(cut|push|squeeze|barge) in"
 )
-_PROHIBITION = r"(do not|never|stop|quit|no|avoid|without|less|why are (we|you))( \w+){0,2}"
+_PROHIBITION = r"(do not|never|stop|quit|no|avoid|without|less|why are (we|you))( (?!lett?ing\b|let\b)\w+){0,2}"
 # "too slowly" complains about slowness (wants pace); "way too fast" complains about speed (wants caution).
-_TOO_SLOW = r"(too|so|way too|really|overly) (slow|slowly|cautious|careful|timid|hesitant|polite)"
+_TOO_SLOW = (
+    r"(too|so|way too|really|overly) (slow|slowly|cautious|cautiously|careful|carefully|timid|timidly|hesitant"
+    r"|hesitantly|polite|politely|passive|passively)"
+)
 _TOO_FAST = r"(too|so|way too|really) (fast|quickly|quick)"
 # Accepting lateness is putting safety first ("I'd rather be late than in a ditch").
 _ACCEPT_LATE = r"(rather|prefer to|accept|accepting|happy to) (be |being |arrive |arriving )?late|better late"
+# Arriving hurt is a safety concern, not pain on board ("late is fine, hurt is not").
+_ARRIVE_HURT = (
+    r"(arrive|arriving|get there|getting there|end up|ending up|get home|getting home) (\w+ )?(hurt|injured"
+    r"|in (a |the )?(hospital|ditch|wreck))"
+)
 # Asking for less caution is asking for pace ("less cautious please, I'm late").
 _LESS_CAREFUL = (
     r"less (careful|cautious|hesitant|hesitation|timid|caution)"
     r"|(do not|never) be (so )?(careful|cautious|timid|hesitant)"
-    r"|(relax|reduce) the (caution|care)"
+    r"|(relax|reduce) the (caution|care)|(do not|never) be (so )?(afraid|scared|shy|timid|nervous) (to|of)"
 )
 
 
@@ -364,6 +399,7 @@ def _cues() -> tuple[_Cue, ...]:
 
 _FORBIDDEN_FAST = _compile(rf"{_PROHIBITION} (?:{_FAST_BEHAVIOUR})|{_TOO_FAST}|{_ACCEPT_LATE}")
 _FORBIDDEN_SLOW = _compile(rf"{_PROHIBITION} (?:{_SLOW_BEHAVIOUR})|{_TOO_SLOW}|{_LESS_CAREFUL}")
+_HURT_ON_ARRIVAL = _compile(_ARRIVE_HURT)
 
 
 @functools.lru_cache(maxsize=8192)
@@ -372,7 +408,9 @@ def _matches(text: str) -> tuple[tuple[str, float, str], ...]:
     lowered = _QUALIFICATION.sub(" ", rules.normalise(text))
     found = []
     # Polarity-flipping cues are read first and their words blanked, so "don't speed" is not also "speed".
-    for pattern, label in ((_FORBIDDEN_FAST, "conservative"), (_FORBIDDEN_SLOW, "aggressive")):
+    for pattern, label in (
+        (_HURT_ON_ARRIVAL, "conservative"), (_FORBIDDEN_FAST, "conservative"), (_FORBIDDEN_SLOW, "aggressive")
+    ):
         found.extend((label, STRONG, match.group(0)) for match in pattern.finditer(lowered))
         lowered = pattern.sub(" ", lowered)
     for cue in _cues():

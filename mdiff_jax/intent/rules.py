@@ -18,7 +18,8 @@ scorer*, a function from texts to probabilities over :data:`~mdiff_jax.intent.de
    Otherwise a non-conceded clause beats a conceded one, a later segment beats an earlier one, and a preference
    beats "base"; an explicit "back to normal" drops the preferences stated before it.
 4. Over a conversation, an utterance with no new preference keeps the previous decision; a cancellation only
-   undoes the strategy it names.
+   undoes the strategy it names, and an ended condition that names nothing ("he's up now") ends the current one.
+5. A clause about a later day ("is it going to snow tomorrow?") carries no time pressure or hazard for this drive.
 """
 
 from __future__ import annotations
@@ -58,7 +59,12 @@ _CONTRACTIONS = (
     (r"\b(\w+)'d\b", r"\1 would"),
     (r"\bdont\b", "do not"),
     (r"\bdoesnt\b", "does not"),
+    (r"\bcant\b", "can not"),
+    (r"\b(is|are|was|were|did|have|has|had|should|could|would|must)nt\b", r"\1 not"),
     (r"\bim\b", "i am"),
+    (r"\bive\b", "i have"),
+    (r"\byoure\b", "you are"),
+    (r"\b(there|what|that)s\b", r"\1 is"),
     (r"\bnevermind\b", "never mind"),
 )
 
@@ -94,17 +100,29 @@ _CORRECTION_OPENING = re.compile(r"^(actually|on second thought|then again|wait|
 _CANCEL_OPENING = re.compile(
     r"^(forget( about)?|never mind|ignore|disregard|skip|(drop|stop|end|quit|undo) (the|that|this|all)|scratch"
     r"|(stop|quit) (being (so |that )?(?=careful|cautious|gentle|slow|soft|delicate)|tiptoeing)|screw|enough (of|with)"
+    r"|(stop|quit) (driving|going) (so |that |this )?(?=careful|cautious|gentle)"
     r"|(turn|switch) off"
     r"|who cares about|to hell with)\b"
 )
-_DANGER = re.compile(r"\b(crash\w*|accidents?|risk\w*|danger\w*|hurt|injur\w*|collision|die|dying)\b")
+_DANGER = re.compile(
+    r"\b(crash\w*|accidents?|risk\w*|danger\w*|hurt|injur\w*|collision|die|dying|in (a |the )?(hospital|ditch|wreck))\b"
+)
 # Questions that ask for information rather than for a way of driving. "Why ...?" questions are complaints
 # ("why are you driving so fast?") and "how about ...?" ones are suggestions, so they are left to the scorer.
 _WH_QUESTION = re.compile(
     r"^((roughly|approximately|so|and|hey|ok|okay|um|just curious) )*(what(?! about| if)|when|where|which|who|whose"
     r"|how(?! about)|do you know|is there (a|an|any))\b"
 )
-_REQUEST = re.compile(r"\b(can|could|would|will) (you|we)\b|\bplease\b")
+_DAYS = r"monday|tuesday|wednesday|thursday|friday|saturday|sunday"
+# A later day, and words that bring a clause back to this drive ("the roads are icy tomorrow and today").
+_LATER_DAY = re.compile(
+    rf"\b(tomorrow|tmrw|the day after|next (week|month|year|weekend|{_DAYS})|this (coming )?weekend|on ({_DAYS})"
+    r"|in (a|one|two|three|four|five|six|\d+|a couple of|a few) (days|weeks|months))\b"
+)
+_THIS_DRIVE = re.compile(r"\b(today|now|right now|tonight|this (morning|afternoon|evening)|at the moment|currently"
+                         r"|already|here|hurry|rush|quick|quickly|fast|faster|careful|carefully|slow)\b")
+_REQUEST = re.compile(r"\b(can|could|would|will) (you|we)\b|\bplease\b|\b(any|a|some) (way|chance|possibility)\b"
+                      r"|\bpossible (to|for)\b")
 # Politeness before a cancelling verb ("please stop the sport mode").
 _POLITE_OPENING = re.compile(r"^((please|kindly|ok|okay|so|and|now|just|can you|could you|would you|you can) )+")
 # "safety over speed": the short phrase after "over" is what the user puts second.
@@ -177,7 +195,10 @@ class Clause:
         cancelled: the clause names something the user withdraws ("forget comfort").
         information_request: a question asking for information ("how long will it take?"), which states no
             preference whatever its topic ("what's the speed limit here?").
-        negation: which negation rule matched ("absence", "indifference", "cancel"), or None.
+        later: the clause is about a later day ("is it going to rain tomorrow?", "my flight is on Friday"), so time
+            pressure or a hazard in it does not concern this drive.
+        negation: which negation rule matched ("absence", "resolved" (an ended condition), "indifference",
+            "cancel"), or None.
         core: the clause with its negation removed: what is being negated, for the scorer to name.
     """
 
@@ -188,6 +209,7 @@ class Clause:
     information_request: bool = False
     negation: str | None = None
     core: str = ""
+    later: bool = False
 
 
 def split_clauses(utterance: str) -> list[Clause]:
@@ -250,7 +272,8 @@ def split_clauses(utterance: str) -> list[Clause]:
             _CANCEL_OPENING.match(_POLITE_OPENING.sub("", lowered))
         )
         information_request = question and bool(_WH_QUESTION.match(lowered)) and not _REQUEST.search(lowered)
-        clauses.append(Clause(text, segment, conceded, cancelled, information_request))
+        later = bool(_LATER_DAY.search(lowered)) and not _THIS_DRIVE.search(lowered)
+        clauses.append(Clause(text, segment, conceded, cancelled, information_request, later=later))
     return [_with_negation(clause) for clause in clauses]
 
 
@@ -261,11 +284,28 @@ _ABSENT_NEED_WORDS = (
     r"|breakable|pressing"
     r"|delicate|special|particular|nervous|scared|afraid|anxious|worried|frightened|fussed|bothered|concerned"
     r"|sick|nauseous|queasy|carsick|asleep|sleeping|in pain|hurting|pregnant|important|a priority|priority"
-    r"|necessary|needed|an issue|a concern|a problem|urgently"
+    r"|necessary|needed|an issue|a concern|a problem|urgently|tired|sleepy|exhausted|drowsy|ill|unwell|dizzy|sore"
+    r"|injured|car ?sick|travel ?sick|motion ?sick"
 )
-_NEGATOR = r"(?:not|no|never|nothing|none|without|neither|nor|no longer)"
-_ABSENT_NEED = re.compile(rf"\b{_NEGATOR}\b(?:\s+\S+){{0,3}}?\s+(?:{_ABSENT_NEED_WORDS})s?\b")
+_NEGATOR = r"(?:not|no|never|nothing|none|nobody|no one|without|neither|nor|no longer)"
+_ABSENT_NEED = re.compile(
+    rf"\b{_NEGATOR}\b(?:\s+\S+){{0,3}}?\s+(?:{_ABSENT_NEED_WORDS})s?\b"
+    rf"|\b(nobody|no one|none of (us|them))\b(?:\s+\S+){{0,5}}?\s+(?:{_ABSENT_NEED_WORDS})s?\b"
+)
 # "I'm not late", "we aren't running late" (but not "I can't be late", which is time pressure).
+# "nothing in the boot can break", "nothing will spill".
+_NOTHING_FRAGILE = re.compile(
+    r"\b(nothing|none of (it|this|that|them))\b(\s+\S+){0,4}\s+(can|could|will|would|might|is going to)"
+    r" (break|spill|smash|shatter|get damaged)\b"
+)
+# "it's not raining", "the roads aren't icy", "there are no kids around": the hazard is absent.
+_NOT_HAZARD = re.compile(
+    r"\b(is|are|was|were|be|been) not (at all |really |very |that |too |so |even )?(raining|snowing|hailing|icy|foggy"
+    r"|misty|wet|slippery|slick|frozen|flooded|dark|windy|stormy|busy|crowded)\b"
+    r"|\b(no|not any) (more )?(rain|snow|ice|fog|mist|kids|children|pedestrians|cyclists|people) (about|around|on|here"
+    r"|today|now|out)\b|\b(there is|there are) (no|not any) (more )?(rain|snow|ice|fog|mist|kids|children|pedestrians"
+    r"|cyclists|people)\b"
+)
 _NOT_LATE = re.compile(r"\b(am|are|is|was|were)\s+not\s+(running\s+|at all\s+)?(late|behind)\b")
 _NOT_PRESSED = re.compile(r"\bnot\s+(\w+\s+)?(pressed|short|pushed|strapped|tight)\s+(for|on)\s+time\b")
 _NO_NEED = re.compile(
@@ -278,7 +318,8 @@ _INDIFFERENCE = re.compile(
     r"\b((do|does|did|would) not (really )?(care|mind|worry)|(does|do) not matter|not matter|matters? little"
     r"|neither \w+ nor \w+|indifferent|not fussy|not bothered (about|how|by)|either (way|is fine)|whichever"
     r"|(can|will) (wait|take a back seat)|takes? a back seat|(comes|is) second(ary)?|is not a priority"
-    r"|(no|nothing|not any) (special|particular)|nothing special|whatever you (think|like|want))\b"
+    r"|(no|nothing|not any) (special|particular)|nothing special|whatever you (think|like|want)"
+    r"|not (something|anything|a thing|what) (i|we) (really |much |particularly )?(care|worry|think) (about|for))\b"
 )
 # Elliptical "not fast" / "fast, not bumpy", but not the idiom "not so fast" (= slow down).
 _ELLIPTICAL_NOT = re.compile(r"^(but )?not (?!so\b|too\b)(\S+\s*){1,3}$")
@@ -302,7 +343,8 @@ _RESOLVED = re.compile(
     r"|burn(ed|t) off|dried (out|up)|worn off|wore off"
     r"|cleared away|calmed down|let up|died down|blown over|woken( up)?)( now| already| again| completely)?$"
     r"|(?<!would )(?<!will )\b(feel|feels|feeling) (better|fine|ok|okay|good|alright)\b(?! if)|\bwoke up\b"
-    r"|\b(is|are) (awake|gone)\b|\bout of the (car|school zone|area|busy)\b|\b(we are|we have) (left|out of|past) the\b"
+    r"|\b(is|are) (awake|gone)\b|(?<!time )\b(is|are) up( now| again| already)?$|\bout of the (car|school zone|area"
+    r"|busy)\b|\b(we are|we have) (left|out of|past) the\b"
     r"|\b(done with|finished|put away|put (the|my) \w+ away|stopped (snowing|raining|hailing|sleeting))\b"
     r"|\b(is|are) out now$|\bgot out (at|of)\b|\b(panic|crisis|emergency) (is )?(over|averted)\b|\bfalse alarm\b"
     r"|\bwoken (up|from)\b"
@@ -320,24 +362,30 @@ _RESOLUTION_WORDS = re.compile(
 _NEGATED_WISH = re.compile(
     r"\b(can|could|must|should|shall|will|would|may|might) not\b|\bnot (want|wanna|wish|like)\b|\bno way\b"
     r"|\b(do|did) not (make|let|get)\b|\b(if|unless) (we|you|i) (do )?not\b"
+    r"|\bnot be (so )?(afraid|scared|shy|nervous|timid|frightened) (to|of)\b"
+    r"|\b(no need|not need|do not|never|no) (to )?(take|taking) (any |unnecessary |big |silly |stupid )?(chances"
+    r"|risks)\b"
 )
 _NEGATION_WORDS = re.compile(
-    r"\b(not|no|never|nothing|none|without|neither|nor|longer|anymore|any more)\b|\b(do|does|did) (?=care|mind|need)"
+    r"\b(not|no|never|nothing|none|nobody|without|neither|nor|longer|anymore|any more)\b|\b(do|does|did) (?=care|mind"
+    r"|need)"
 )
 
 
 def _negation_kind(lowered: str) -> str | None:
-    """Which negation rule a normalised clause matches: "indifference", "absence", or None."""
+    """Which negation rule a normalised clause matches: "indifference", "resolved", "absence", or None."""
     if _INDIFFERENCE.search(lowered):
         return "indifference"
     if "than" in lowered and _DANGER.search(lowered):
         return None  # "I'd rather be late than in an accident" is a wish for safety, not an absence of hurry
     if _RESOLVED.search(lowered) and not re.search(r"\bnot\b", lowered):
-        return "absence"
+        return "resolved"
     if _NO_HURRY_IDIOM.search(lowered) or _NOT_LATE.search(lowered) or _NOT_PRESSED.search(lowered):
         return "absence"
     if _NEGATED_WISH.search(lowered):
         return None
+    if _NOTHING_FRAGILE.search(lowered) or _NOT_HAZARD.search(lowered):
+        return "absence"
     if _NO_NEED.search(lowered) or _NO_LONGER.search(lowered) or _ABSENT_NEED.search(lowered):
         return "absence"
     if _ELLIPTICAL_NOT.match(lowered):
@@ -390,6 +438,8 @@ class UtteranceReading:
         negates: strategies the utterance cancels (with no new preference of the same kind after them).
         explanation: the clause readings and the rule that picked the label.
         utterance: the words read.
+        ends_unnamed: the utterance only says that something has ended without naming it ("he's up now",
+            "it's over"): in a conversation that ends the current preference.
     """
 
     label: str
@@ -397,6 +447,7 @@ class UtteranceReading:
     negates: tuple[str, ...]
     explanation: str
     utterance: str = ""
+    ends_unnamed: bool = False
 
 
 def _label_from_probabilities(probabilities: np.ndarray) -> tuple[str, float]:
@@ -429,6 +480,8 @@ def read_clauses(clauses: Sequence[Clause], scorer: ClauseScorer) -> list[Clause
             continue
         if not clause.negation:
             label, probability = _label_from_probabilities(row)
+            if clause.later and label in ("aggressive", "conservative"):
+                label, probability = NO_PREFERENCE, 1.0 - probability
             readings.append(ClauseReading(clause, label, probability))
             continue
         core_row = next(core_rows)
@@ -448,6 +501,8 @@ def _describe(reading: ClauseReading, evidence: EvidenceFn | None) -> str:
     tags = []
     if reading.clause.information_request:
         tags.append("information question")
+    if reading.clause.later:
+        tags.append("about a later day")
     cues = evidence(reading.clause.text) if evidence else ""
     if cues:
         tags.append(f"cues: {cues}")
@@ -515,6 +570,9 @@ def combine(readings: Sequence[ClauseReading], evidence: EvidenceFn | None = Non
         rule = "cancelled preference leaves default driving" if negates else "explicit default driving"
         return UtteranceReading("base", best.probability, negates, f"{explanation}. {rule}")
     best = max(readings, key=lambda reading: reading.probability)
+    if any(reading.clause.negation == "resolved" for reading in readings):
+        return UtteranceReading(NO_PREFERENCE, best.probability, (), f"{explanation}. Something unnamed has ended",
+                                ends_unnamed=True)
     return UtteranceReading(NO_PREFERENCE, best.probability, (), f"{explanation}. No driving preference stated")
 
 
@@ -563,6 +621,11 @@ def follow_conversation(readings: Sequence[UtteranceReading]) -> ConversationOut
     reason = f"{readings[0].explanation}; default driving"
     decided_at = None  # the turn that set the current strategy
     for turn, reading in enumerate(readings):
+        if reading.label == NO_PREFERENCE and reading.ends_unnamed and turn and strategy != "base":
+            # "He's up now" after "my son is asleep": the condition behind the current preference has ended.
+            reason = f"{reading.explanation} (turn {turn + 1} ends {strategy}: back to base)"
+            strategy, confidence, decided_at = "base", reading.confidence, turn
+            continue
         if reading.label == NO_PREFERENCE:
             continue
         if reading.label == "base" and reading.negates and strategy not in reading.negates and turn:
