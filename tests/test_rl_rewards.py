@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -9,8 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mdiff_jax.eval import closed_loop
 from mdiff_jax.rl import config as rl_config
 from mdiff_jax.rl import rewards
+from mdiff_jax.sim import geometry
 
 F = 20  # 2 s at 10 Hz
 DT = 0.1
@@ -109,8 +112,17 @@ def test_separating_axis_test_is_oriented():
     assert bool(rewards.boxes_overlap(jnp.zeros(2), u1, h1, jnp.array([1.0, 1.0]), u2, h2))
 
 
+def with_spare_lane_row(s: dict) -> dict:
+    """The scene with one more, empty lane row: the lane set does not fill its slots, so it is the complete map within
+    ``map_radius`` (a full set may be a crop that dropped farther lanes; see ``rewards`` *Map coverage*)."""
+    s = dict(s)
+    for key in ("lanes", "lanes_speed_limit", "lanes_has_speed_limit"):
+        s[key] = np.concatenate([s[key], np.zeros_like(s[key][:1])])
+    return s
+
+
 def test_off_road_fraction():
-    s = scene()
+    s = with_spare_lane_row(scene())
     assert terms(straight_plan(10.0, y=3.5), s)["off_road"] == (0.0, True)  # the left lane is road too
     plan = straight_plan(10.0)
     plan[F // 2:, 1] = 10.0  # second half 10 m to the left of every lane
@@ -122,6 +134,37 @@ def test_off_road_fraction():
     assert terms(plan, s)["off_road"][0] == 1.0
     s["lanes"][:] = 0.0
     assert terms(plan, s)["off_road"] == (0.0, False)
+
+
+def test_off_road_tolerance_is_the_closed_loop_one():
+    # A corner counts as off road from DRIVABLE_TOLERANCE (0.3 m) outside every lane, as in the closed-loop metric.
+    assert S.drivable_margin == geometry.DRIVABLE_TOLERANCE == closed_loop.DRIVABLE_TOLERANCE
+    s = with_spare_lane_row(scene())
+    edge = 3.5 + 1.75 - 0.5 * S.ego_width  # box centre y at which the left corners touch the left lane's edge
+    assert terms(straight_plan(10.0, y=edge + 0.25), s)["off_road"][0] == 0.0
+    assert terms(straight_plan(10.0, y=edge + 0.35), s)["off_road"][0] == 1.0
+
+
+def off_road(plan, s, settings=S) -> float:
+    return float(rewards.off_road(jnp.asarray(plan), {k: jnp.asarray(v) for k, v in s.items()}, settings).value)
+
+
+def test_off_road_judges_only_the_lane_crop():
+    s = with_spare_lane_row(scene())
+    # 55 m/s: the lanes end at x = 90 m; corners past x = 91.7 (end cap + tolerance) are off road up to the 100 m crop
+    # radius and not judged beyond it. Front corners reach (91.7, 100) at steps 16, 17, rear ones at 17, 18.
+    fast = straight_plan(55.0)
+    assert off_road(fast, s) == pytest.approx(3 / F)
+    assert off_road(fast, s, dataclasses.replace(S, map_radius=1e4)) == pytest.approx(5 / F)  # steps 16..20
+    far_left = straight_plan(10.0, y=10.0)  # every corner off road, at least 8.85 m from the ego origin
+    assert off_road(far_left, s) == 1.0
+    assert off_road(far_left, s, dataclasses.replace(S, map_radius=8.0)) == 0.0
+    # Every lane slot used: the set may be a nearest-first crop, complete only up to its farthest lane (3.5 m away).
+    assert off_road(far_left, scene()) == 0.0
+    assert off_road(straight_plan(10.0, y=2.6), scene()) == 0.0  # the left corners, 3.75 m out, are not judged
+    full = scene()
+    full["lanes"][2] = 0.0  # -> rows 0, 1 lanes, row 2 free: complete again
+    assert off_road(straight_plan(10.0, y=-3.5), full) == 1.0
 
 
 def test_speeding_uses_nearest_lane_with_a_known_limit():

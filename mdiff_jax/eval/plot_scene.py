@@ -42,6 +42,79 @@ def _lane_polygons(lanes: np.ndarray) -> list[np.ndarray]:
     return [np.concatenate([l, r[::-1]]) for l, r in zip(left, right)]
 
 
+def draw_box(ax, x, y, cos, sin, width, length, color, alpha: float = 0.9, zorder: float = 5, lw: float = 0.5):
+    """An oriented box centred at (x, y), filled with ``color`` and outlined in black."""
+    ax.add_patch(plt.Polygon(_box(x, y, cos, sin, width, length), closed=True, facecolor=color, edgecolor="k", lw=lw,
+                             alpha=alpha, zorder=zorder))
+
+
+def draw_ego(ax, rear_x: float = 0.0, rear_y: float = 0.0, heading: float = 0.0, width: float = EGO_WIDTH,
+             length: float = EGO_LENGTH, rear_axle_to_center: float = EGO_REAR_AXLE_TO_CENTER, alpha: float = 1.0):
+    """The ego box from its rear-axle pose, with a white heading arrow from the rear axle."""
+    cos, sin = np.cos(heading), np.sin(heading)
+    draw_box(ax, rear_x + rear_axle_to_center * cos, rear_y + rear_axle_to_center * sin, cos, sin, width, length,
+             EGO_COLOR, alpha=alpha, zorder=9, lw=0.8)
+    ax.arrow(rear_x, rear_y, 3.5 * cos, 3.5 * sin, width=0.08, head_width=0.7, color="white", zorder=9.5,
+             length_includes_head=True, alpha=alpha)
+
+
+def _draw_junction(scene: Mapping[str, np.ndarray], ax) -> None:
+    """The intersection area and crosswalks of the ``sim_*`` keys, where present."""
+    if "sim_intersection_polygon" in scene and scene["sim_intersection_valid"].any():
+        polygon = scene["sim_intersection_polygon"][0][scene["sim_intersection_valid"][0]]
+        ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="#e3e6e8", edgecolor="#b0b7bc", lw=0.6, zorder=0.5))
+    if "sim_crosswalk_polygon" in scene:
+        for polygon, ok in zip(scene["sim_crosswalk_polygon"], scene["sim_crosswalk_valid"]):
+            if ok:
+                ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="white", edgecolor="#90a4ae", hatch="////",
+                                         lw=0.5, zorder=1.5))
+
+
+def draw_sim_map(scene: Mapping[str, np.ndarray], ax) -> None:
+    """The simulator's map (``sim_lane_*``: every lane along the logged path, not only the 100 m ``lanes`` crop):
+    lane surfaces with the route tinted, boundaries, the junction and crosswalks."""
+    valid = np.asarray(scene["sim_lane_valid"], bool)
+    rows = np.flatnonzero(valid.any(-1))
+    left, right = scene["sim_lane_left"], scene["sim_lane_right"]
+    surfaces = {i: np.concatenate([left[i][valid[i]], right[i][valid[i]][::-1]]) for i in rows}
+    route = [int(i) for i in scene.get("sim_route_lanes", ()) if i >= 0 and int(i) in surfaces]
+    ax.add_collection(PolyCollection(list(surfaces.values()), facecolors=ROAD_COLOR, edgecolors="none", zorder=0))
+    ax.add_collection(PolyCollection([surfaces[i] for i in route], facecolors=ROUTE_COLOR, edgecolors="none", zorder=1))
+    _draw_junction(scene, ax)
+    boundaries = [left[i][valid[i]] for i in rows] + [right[i][valid[i]] for i in rows]
+    ax.add_collection(LineCollection(boundaries, colors="#90a4ae", linewidths=0.7, zorder=2))
+
+
+def draw_sim_agents(ax, state: np.ndarray, valid: np.ndarray, size: np.ndarray, kind: np.ndarray) -> None:
+    """The simulator's agents at one step: ``state`` [A, 5] box centre x, y, heading, vx, vy; ``valid`` [A];
+    ``size`` [A, 2] width, length; ``kind`` [A] 0 vehicle, 1 pedestrian, 2 bicycle, 3 static, -1 padding."""
+    for row, ok, (width, length), k in zip(state, valid, size, kind):
+        if not ok or k < 0:
+            continue
+        color = AGENT_COLORS[k] if k < 3 else STATIC_COLORS[1]
+        draw_box(ax, row[0], row[1], np.cos(row[2]), np.sin(row[2]), width, length, color, zorder=5)
+        if k == 1:
+            ax.plot(row[0], row[1], "o", ms=3.5, color=color, mec="k", mew=0.4, zorder=5.6)
+
+
+def legend_handles(names=("vehicle", "pedestrian", "bicycle", "ego", "route lanes", "static object", "light green",
+                          "light yellow", "light red", "limit km/h")) -> list:
+    """Legend entries of the scene layers, by name."""
+    styles = {
+        "vehicle": dict(color=AGENT_COLORS[0], lw=6),
+        "pedestrian": dict(color=AGENT_COLORS[1], lw=6),
+        "bicycle": dict(color=AGENT_COLORS[2], lw=6),
+        "ego": dict(color=EGO_COLOR, lw=6),
+        "route lanes": dict(color=ROUTE_COLOR, lw=6),
+        "static object": dict(color=STATIC_COLORS[2], marker="s", lw=0),
+        "light green": dict(color=LIGHT_COLORS[0], lw=2),
+        "light yellow": dict(color=LIGHT_COLORS[1], lw=2),
+        "light red": dict(color=LIGHT_COLORS[2], lw=2),
+        "limit km/h": dict(color="#37474f", marker="o", mfc="white", mec="#d62728", lw=0),
+    }
+    return [plt.Line2D([], [], label=name, **styles[name]) for name in names]
+
+
 def _meta_title(scene: Mapping[str, np.ndarray]) -> str:
     parts = []
     if "meta_road_type" in scene:
@@ -80,13 +153,7 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
     route = scene["route_lanes"][_valid_rows(scene["route_lanes"][..., :8])]
     ax.add_collection(PolyCollection(_lane_polygons(lanes), facecolors=ROAD_COLOR, edgecolors="none", zorder=0))
     ax.add_collection(PolyCollection(_lane_polygons(route), facecolors=ROUTE_COLOR, edgecolors="none", zorder=1))
-    if "sim_intersection_polygon" in scene and scene["sim_intersection_valid"].any():
-        polygon = scene["sim_intersection_polygon"][0][scene["sim_intersection_valid"][0]]
-        ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="#e3e6e8", edgecolor="#b0b7bc", lw=0.6, zorder=0.5))
-    if "sim_crosswalk_polygon" in scene:
-        for polygon, ok in zip(scene["sim_crosswalk_polygon"], scene["sim_crosswalk_valid"]):
-            if ok:
-                ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="white", edgecolor="#90a4ae", hatch="////", lw=0.5, zorder=1.5))
+    _draw_junction(scene, ax)
     boundaries = [lane[:, 0:2] + lane[:, 4:6] for lane in lanes] + [lane[:, 0:2] + lane[:, 6:8] for lane in lanes]
     ax.add_collection(LineCollection(boundaries, colors="#90a4ae", linewidths=0.7, zorder=2))
     light = np.argmax(lanes[:, 0, 8:12], axis=-1)
@@ -143,9 +210,7 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
     plt.colorbar(points, ax=ax, fraction=0.035, pad=0.02, label="expert future time (s)")
     width, length = scene.get("sim_ego_size", (EGO_WIDTH, EGO_LENGTH))  # scenes without sim_ keys: nuPlan's ego
     offset = float(scene.get("sim_ego_rear_axle_to_center", EGO_REAR_AXLE_TO_CENTER))
-    ax.add_patch(plt.Polygon(_box(offset, 0.0, 1.0, 0.0, width, length), closed=True, facecolor=EGO_COLOR, edgecolor="k",
-                             lw=0.8, zorder=9))
-    ax.arrow(0.0, 0.0, 3.5, 0.0, width=0.08, head_width=0.7, color="white", zorder=9.5, length_includes_head=True)
+    draw_ego(ax, width=width, length=length, rear_axle_to_center=offset)
 
     # The view: from a little behind the ego to well ahead, and as wide as the lanes in it (at least +-25 m).
     x_lo, x_hi = -0.5 * radius, 1.5 * radius
@@ -159,18 +224,7 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
     ax.set_ylabel("y (m, left)")
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.set_title(title if title is not None else _meta_title(scene), fontsize=10)
-    handles = [
-        plt.Line2D([], [], color=AGENT_COLORS[0], lw=6, label="vehicle"),
-        plt.Line2D([], [], color=AGENT_COLORS[1], lw=6, label="pedestrian"),
-        plt.Line2D([], [], color=AGENT_COLORS[2], lw=6, label="bicycle"),
-        plt.Line2D([], [], color=EGO_COLOR, lw=6, label="ego"),
-        plt.Line2D([], [], color=ROUTE_COLOR, lw=6, label="route lanes"),
-        plt.Line2D([], [], color=STATIC_COLORS[2], marker="s", lw=0, label="static object"),
-        plt.Line2D([], [], color=LIGHT_COLORS[0], lw=2, label="light green"),
-        plt.Line2D([], [], color=LIGHT_COLORS[1], lw=2, label="light yellow"),
-        plt.Line2D([], [], color=LIGHT_COLORS[2], lw=2, label="light red"),
-        plt.Line2D([], [], color="#37474f", marker="o", mfc="white", mec="#d62728", lw=0, label="limit km/h"),
-    ]
+    handles = legend_handles()
     ax.legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.9, ncol=2)
     return ax
 

@@ -21,7 +21,8 @@ name                        unit    definition
 ``following_distance``      m       mean over steps of the bumper-to-bumper gap to the lead, capped at
                                     ``max_following_distance`` (D); invalid (fill D) when no step has a lead
 ``collision``               0 / 1   1 if the ego box overlaps a neighbour or static-object box at any step
-``off_road``                0..1    fraction of steps with an ego box corner outside every lane
+``off_road``                0..1    fraction of steps with an ego box corner outside every lane (within the map
+                                    crop's coverage; see *Drivable corridor*)
 ``speeding``                m/s     mean ``max(v_k - limit_k, 0)``; limit of the nearest lane with a known limit;
                                     invalid (fill 0) when no lane has one
 ==========================  ======  ==============================================================================
@@ -38,10 +39,19 @@ ahead (longitudinal offset > 0) and within ``lane_half_width`` (1.75 m) laterall
 (no map matching); a cut-in counts once its centre is within the half-width.
 
 *Drivable corridor*: a point is on road when it lies within some lane, i.e. its distance to the lane's centreline
-polyline (``lanes`` channels 0, 1; segments between consecutive non-padding points) is at most that lane's
+polyline (``lanes`` channels 0, 1; segments between consecutive non-padding points) is less than that lane's
 half-width on its side: ``|left-centre offset|`` (channels 4, 5) or ``|right-centre offset|`` (channels 6, 7),
-interpolated along the segment, plus ``drivable_margin``. Only the ``lanes`` in the scene count, so a plan that
-outruns the lane set's radius is off road; scenes without lanes give ``off_road`` invalid (fill 0).
+interpolated along the segment, plus ``drivable_margin`` (default: the closed-loop drivable-area tolerance
+``mdiff_jax.sim.geometry.DRIVABLE_TOLERANCE``, 0.3 m, so a corner counts as off road when it is at least that far
+outside every lane, as in ``mdiff_jax.eval.closed_loop.drivable_area_compliance``). Scenes without lanes give
+``off_road`` invalid (fill 0).
+
+*Map coverage*: the ``lanes`` of a scene are a crop (the lanes within ``map_radius`` = 100 m of the ego, nearest
+first, at most ``lane_num`` of them), so nothing is known about the road beyond it: only corners inside the crop's
+coverage disc are judged. The disc is centred on the ego origin with radius ``map_radius``, or, when every lane slot
+is used (the crop may have dropped farther lanes), the distance of the farthest kept lane from the origin (all lanes
+nearer than it are in the set). Before this rule a fast expert that drove past the 100 m crop was "off road" in 14-32 %
+of synthetic scenes (BUILD_NOTES, open-loop evaluation).
 
 Strategy weights (``mdiff_jax.rl.config.reward_config``; scale: advantages are group-normalised, so only each
 weight times the within-group spread of its metric matters). Safety terms are constraints in both designs: a
@@ -73,6 +83,8 @@ from typing import Callable, Mapping, NamedTuple
 
 import jax.numpy as jnp
 
+from mdiff_jax.sim.geometry import DRIVABLE_TOLERANCE
+
 Array = jnp.ndarray
 
 EGO_WIDTH = 2.297
@@ -92,7 +104,10 @@ class RewardSettings:
         rear_axle_to_center: distance from the rear axle (the plan's reference point) to the box centre, m.
         lane_half_width: lateral band of the lead-vehicle test, m.
         max_following_distance: gap cap D and lead-search range, m.
-        drivable_margin: slack added to every lane half-width in the off-road test, m.
+        drivable_margin: slack added to every lane half-width in the off-road test, m (the closed-loop
+            drivable-area tolerance).
+        map_radius: radius of the scene's lane crop around the ego (the data's query radius), m; corners beyond the
+            lane set's coverage are not judged off road.
     """
 
     dt: float = 0.1
@@ -101,7 +116,8 @@ class RewardSettings:
     rear_axle_to_center: float = EGO_REAR_AXLE_TO_CENTER
     lane_half_width: float = 1.75
     max_following_distance: float = 50.0
-    drivable_margin: float = 0.0
+    drivable_margin: float = DRIVABLE_TOLERANCE
+    map_radius: float = 100.0
 
     @classmethod
     def from_config(cls, rewards_config) -> "RewardSettings":
@@ -307,15 +323,30 @@ def _box_corners(centre: Array, u: Array, s: RewardSettings) -> Array:
     return jnp.swapaxes(centre[None] + offsets, 0, 1)
 
 
+def _map_coverage_radius(seg: dict[str, Array], s: RewardSettings) -> Array:
+    """Radius of the disc around the ego origin within which the scene's lane set is complete (see *Map coverage*).
+
+    ``map_radius``; when every lane row holds a lane, the crop may have dropped lanes beyond its farthest one, so the
+    radius shrinks to that lane's distance from the origin (the nearest point of its centreline segments).
+    """
+    dist2, _ = _segment_query(jnp.zeros((1, 2), seg["ax"].dtype), seg)
+    lane_dist = jnp.sqrt(jnp.min(jnp.where(seg["valid"], dist2[0], jnp.inf), axis=1))  # [L], inf for empty rows
+    present = jnp.any(seg["valid"], axis=1)
+    farthest = jnp.max(jnp.where(present, lane_dist, 0.0))
+    return jnp.where(jnp.all(present), jnp.minimum(farthest, s.map_radius), s.map_radius)
+
+
 def off_road(plan, scene, s: RewardSettings) -> MetricResult:
-    """Fraction of steps at which some ego box corner lies outside every lane (0..1)."""
+    """Fraction of steps at which some ego box corner inside the map's coverage lies at least ``drivable_margin``
+    outside every lane (0..1); see *Drivable corridor* and *Map coverage*."""
     centre, u = _ego_boxes(plan, s)
     corners = _box_corners(centre, u, s).reshape(-1, 2)
     seg = _lane_segments(scene, plan.dtype)
     dist2, half = _segment_query(corners, seg)
     limit = half + s.drivable_margin
-    inside = jnp.any(seg["valid"][None] & (dist2 <= limit * limit), axis=(1, 2))
-    step_off = ~jnp.all(inside.reshape(plan.shape[0], 4), axis=1)
+    inside = jnp.any(seg["valid"][None] & (dist2 < limit * limit), axis=(1, 2))
+    judged = jnp.sum(corners * corners, axis=-1) <= jnp.square(_map_coverage_radius(seg, s))
+    step_off = jnp.any((judged & ~inside).reshape(plan.shape[0], 4), axis=1)
     return MetricResult(jnp.mean(step_off.astype(plan.dtype)), jnp.any(seg["valid"]))
 
 

@@ -11,6 +11,9 @@ EGO_WIDTH = 2.297
 EGO_LENGTH = 5.176
 EGO_REAR_TO_CENTER = 1.461
 EGO_WHEELBASE = 3.089
+# A box corner at least this far from every drivable polygon is off road (nuPlan drivable-area compliance, §8.2);
+# the GRPO off-road reward (mdiff_jax.rl.rewards) uses the same tolerance.
+DRIVABLE_TOLERANCE = 0.3
 
 
 def wrap_angle(a):
