@@ -31,7 +31,8 @@ _DATA = flags.DEFINE_string("data", None, "directory of scene npz files with sim
 _OUT = flags.DEFINE_string("out", None, "output JSON file (a Markdown table is written beside it)")
 _NUM = flags.DEFINE_integer("num", None, "number of scenarios (default: all)")
 _BATCH = flags.DEFINE_integer("batch", 16, "scenarios per rollout batch")
-_STEPS = flags.DEFINE_integer("steps", rollout.NUM_STEPS, "simulated samples T (149 = 15 s scenario)")
+_STEPS = flags.DEFINE_integer("steps", None, "simulated samples T (default: 149 = a 15 s scenario, or fewer if the "
+                              "scenes' sim_ logs are shorter, e.g. 80 for 8 s windows of real scenes)")
 _INTERVAL = flags.DEFINE_integer("plan_interval", 1, "planner call interval in 0.1 s steps (1 = 10 Hz, 5 = 0.5 s)")
 _BASELINES = flags.DEFINE_bool("baselines", True, "also score log replay and constant velocity")
 _SEED = flags.DEFINE_integer("seed", 0, "planner noise seed")
@@ -104,12 +105,17 @@ def closed_loop_main():
     config, params = load_model(_WORKDIR.value) if _WORKDIR.value else random_model(_RANDOM_INIT.value)
     raw, paths = scenario.load_dir(_DATA.value, _NUM.value)
     scenarios = [scenario.from_scene(s) for s in raw]
+    available = min(s["ego_state"].shape[0] - int(s["current_index"]) - 1 for s in scenarios)
+    num_steps = min(rollout.NUM_STEPS, available) if _STEPS.value is None else _STEPS.value
+    if num_steps > available:
+        raise app.UsageError(f"--steps={num_steps}, but the scenes' sim_ logs hold {available} steps after the "
+                             "current one")
     reactive = _AGENTS.value == "reactive"
-    common = dict(data_config=config.data, reactive=reactive, num_steps=_STEPS.value, batch=_BATCH.value,
+    common = dict(data_config=config.data, reactive=reactive, num_steps=num_steps, batch=_BATCH.value,
                   seed=_SEED.value)
     keep = lambda s: {k: s[k] for k in COLUMNS}
     result = {"num_scenarios": len(scenarios), "agents": _AGENTS.value, "plan_interval": _INTERVAL.value,
-              "num_steps": _STEPS.value, "scenarios": [Path(p).stem for p in paths], "strategies": {},
+              "num_steps": num_steps, "scenarios": [Path(p).stem for p in paths], "strategies": {},
               "per_scenario_score": {}}
     from mdiff_jax.model import network
 
