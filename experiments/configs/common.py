@@ -34,3 +34,31 @@ def pretrain_config() -> ml_collections.ConfigDict:
     c.train.keep_checkpoints = 3
     c.train.async_checkpoints = True
     return c
+
+
+def grpo_experiment_config() -> ml_collections.ConfigDict:
+    """The blocks of ``experiments.grpo`` (``mdiff_jax.training.grpo_run``); the model, data layout and diffusion
+    settings come from the ``--init`` run. A ``model`` / ``diffusion`` field added here must equal the init's."""
+    from mdiff_jax.rl.config import grpo_config
+
+    c = ml_collections.ConfigDict()
+    c.strategy = "all"  # a head, comma-separated heads (trained in that order), or 'all': every head but base
+    c.seed = 0  # rollout noise: strategy s uses fold_in(key(seed), strategy id)
+    c.init_from = "ema_params"  # the tree of the init checkpoint GRPO starts from: 'ema_params' | 'params'
+    c.data = ml_collections.ConfigDict()
+    c.data.dir = ""  # empty: the init run's scenes (data.dir, or its synthetic scenes)
+    c.data.eval_dir = ""
+    c.grpo = grpo_config()
+    c.train = ml_collections.ConfigDict()
+    c.train.batch_size = 8  # scenes per step; each is a group of grpo.group_size rollouts
+    c.train.num_steps = 1000  # per strategy
+    c.train.log_every = 10
+    c.train.checkpoint_every = 100
+    c.train.keep_checkpoints = 3
+    c.train.async_checkpoints = True
+    c.eval = ml_collections.ConfigDict()
+    c.eval.num_scenes = 200  # the first held-out scenes (file order), before and after each strategy
+    c.eval.batch_size = 16
+    c.eval.seed = 0  # planner noise (the same for before and after)
+    c.eval.sde_samples = 4  # stochastic rollouts per scene for reward_sde_before / _after (0: skip)
+    return c

@@ -77,6 +77,9 @@ def grpo_config() -> ml_collections.ConfigDict:
     c.ema_decay = 0.999  # EMA of the head after every step (pre-training's value)
     c.eta = 1.0  # DDIM-eta of the rollout sampler (per_step needs eta > 0)
     c.remat = False  # jax.checkpoint each sampler step of the differentiated rollout (family B)
+    # Policy epoch of the training loop (``mdiff_jax.training.grpo_run``): pi_old is synchronised with pi_theta after
+    # every this many steps (Algorithm 2's last line); 0 = after each pass over the training scenes (the paper's epoch).
+    c.steps_per_epoch = 0
     c.rewards = reward_config()
     return c
 

@@ -26,7 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, steps_per_epoch
 from mdiff_jax.training import checkpoint as ckpt
-from mdiff_jax.training import objective
+from mdiff_jax.training import objective, run_dir
 from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
 from mdiff_jax.training.optim import ema_update, make_optimizer
 
@@ -83,8 +83,14 @@ class RunData:
     eval: SceneDataset
 
 
-def prepare_data(config, workdir: Path) -> RunData:
-    """The training and held-out scene sets; synthetic scenes are generated into the workdir when no dir is given."""
+def prepare_data(config, workdir: Path, search=()) -> RunData:
+    """The training and held-out scene sets; synthetic scenes are generated into the workdir when no dir is given.
+
+    ``search``: other run directories whose generated ``data/train`` and ``data/eval`` are reused when they hold
+    the same scenes (:func:`find_synthetic`), e.g. the pre-training run that a GRPO run descends from; otherwise
+    the scenes are generated into ``<workdir>/data`` (the same scenes: generation is a function of count, seed and
+    layout).
+    """
     data = config.data
     if data.dir:
         train = SceneDataset(data.dir, data, skip_bad=data.skip_bad)
@@ -98,12 +104,32 @@ def prepare_data(config, workdir: Path) -> RunData:
         return RunData(train, held_out)
     from mdiff_jax.data import synthetic
 
-    train_dir, eval_dir = workdir / "data" / "train", workdir / "data" / "eval"
-    for out, num, seed in ((train_dir, data.num_synthetic, config.seed), (eval_dir, data.num_eval, config.seed + 1)):
+    dirs = []
+    for name, num, seed in (("train", data.num_synthetic, config.seed), ("eval", data.num_eval, config.seed + 1)):
+        out = find_synthetic(search, name, num, seed, data) or workdir / "data" / name
         if not (out / "summary.json").exists():
             logging.info("generating %d synthetic scenes into %s", num, out)
             synthetic.write_dataset(out, num, seed=seed, data_config=data)
-    return RunData(SceneDataset(train_dir, data), SceneDataset(eval_dir, data))
+        dirs.append(out)
+    return RunData(SceneDataset(dirs[0], data), SceneDataset(dirs[1], data))
+
+
+def find_synthetic(run_dirs, name: str, num: int, seed: int, data_config) -> Path | None:
+    """The first ``<run_dir>/data/<name>`` holding synthetic scenes generated with this count, seed and layout."""
+    from mdiff_jax.config import data_config as layout_fields
+
+    layout = {k: data_config[k] for k in layout_fields()}
+    for run_dir in run_dirs:
+        candidate = Path(run_dir) / "data" / name
+        try:
+            made = json.loads((candidate / "summary.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        saved = made.get("data_config", {})
+        if (made.get("num_scenes"), made.get("seed")) == (num, seed) and all(
+                saved.get(k) == v for k, v in layout.items()):
+            return candidate
+    return None
 
 
 def _check_workdir(config, workdir: Path) -> None:
@@ -113,21 +139,7 @@ def _check_workdir(config, workdir: Path) -> None:
     resumed, or restarted if it was killed before its first checkpoint). A workdir without one may hold only what a
     run writes before that file (the generated ``data``).
     """
-    saved = workdir / CONFIG_FILE
-    if saved.exists():
-        before = json.loads(saved.read_text())
-        now = json.loads(config.to_json())
-        for block in ("model", "data", "diffusion"):
-            if before.get(block) != now.get(block):
-                diff = sorted(k for k in set(before.get(block, {})) | set(now.get(block, {}))
-                              if before.get(block, {}).get(k) != now.get(block, {}).get(k))
-                raise ValueError(f"{saved}: the run in this workdir has a different {block} config "
-                                 f"({', '.join(f'{block}.{k}' for k in diff)}); use a new --workdir")
-        return
-    foreign = sorted(p.name for p in workdir.iterdir() if p.name not in ("data", "checkpoints"))
-    if foreign:
-        raise FileExistsError(f"{workdir} already holds {', '.join(foreign)} but no run of ours: "
-                              "refusing to overwrite; choose another --workdir")
+    run_dir.check_workdir(config, workdir, keys=("model", "data", "diffusion"))
 
 
 def to_host(tree):

@@ -3,7 +3,8 @@
 ``<workdir>/config.json`` (the ConfigDict as JSON) and ``<workdir>/checkpoints/<step>/state`` (orbax, see
 :mod:`mdiff_jax.training.checkpoint`) holding ``params``, ``ema_params``, ``opt_state``, ``step``, ``rng`` and
 ``data_position``. Pre-training, reference conversion, head transfer and GRPO all produce this layout, so any of
-them can feed the next stage or an evaluation.
+them can feed the next stage or an evaluation. A run initialised from another one (head transfer, GRPO) records
+it in ``<workdir>/init.json``; :func:`init_chain` follows these records (e.g. to the pre-training run's scenes).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import orbax.checkpoint as ocp
 from mdiff_jax.training.checkpoint import STATE_ITEM, Checkpointer
 
 CONFIG_FILE = "config.json"
+INIT_FILE = "init.json"  # {"init": the run directory this run's parameters came from, ...}
 
 
 def read_config(workdir) -> ml_collections.ConfigDict:
@@ -39,6 +41,58 @@ def read_config(workdir) -> ml_collections.ConfigDict:
 def write_config(workdir, config) -> None:
     Path(workdir).mkdir(parents=True, exist_ok=True)
     (Path(workdir) / CONFIG_FILE).write_text(config.to_json(indent=2) + "\n")
+
+
+def check_workdir(config, workdir, keys=("model", "data", "diffusion"), allowed=("data", "checkpoints")) -> None:
+    """Refuses to write into a workdir that holds anything but a run of this config.
+
+    A workdir with our ``config.json`` is ours: it must match in ``keys`` (config blocks or top-level fields;
+    the error names every differing field). A workdir without one may hold only ``allowed`` entries (what a run
+    writes before that file).
+
+    Raises:
+        ValueError: the saved config differs. FileExistsError: the workdir holds foreign files.
+    """
+    workdir = Path(workdir)
+    saved = workdir / CONFIG_FILE
+    if saved.exists():
+        before = json.loads(saved.read_text())
+        now = json.loads(config.to_json())
+        for key in keys:
+            old, new = before.get(key), now.get(key)
+            if old == new:
+                continue
+            if isinstance(old, dict) and isinstance(new, dict):
+                fields = sorted(f"{key}.{k}" for k in set(old) | set(new) if old.get(k) != new.get(k))
+            else:
+                fields = [f"{key} ({old!r} -> {new!r})"]
+            raise ValueError(f"{saved}: the run in this workdir has a different {key} config "
+                             f"({', '.join(fields)}); use a new --workdir")
+        return
+    foreign = sorted(p.name for p in workdir.iterdir() if p.name not in allowed)
+    if foreign:
+        raise FileExistsError(f"{workdir} already holds {', '.join(foreign)} but no run of ours: "
+                              "refusing to overwrite; choose another --workdir")
+
+
+def write_init_record(workdir, init_workdir, **info) -> None:
+    """Records (``init.json``) which run directory ``workdir``'s parameters were initialised from."""
+    record = {"init": str(Path(init_workdir).absolute()), **info}
+    (Path(workdir) / INIT_FILE).write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
+
+
+def init_chain(workdir, max_depth: int = 16) -> list[Path]:
+    """``workdir``, the run it was initialised from, that run's init, ... (following ``init.json`` records)."""
+    chain = [Path(workdir).absolute()]
+    while len(chain) < max_depth:
+        try:
+            parent = Path(json.loads((chain[-1] / INIT_FILE).read_text())["init"])
+        except (OSError, ValueError, KeyError, TypeError):
+            break
+        if parent in chain:
+            break
+        chain.append(parent)
+    return chain
 
 
 def load_state_tree(workdir, step: int | None = None) -> tuple[dict, int]:
@@ -118,5 +172,6 @@ def transfer_heads(init_workdir, workdir, strategies) -> dict:
     params = network.replicate_head(state["params"], config, source)
     ema_params = network.replicate_head(state["ema_params"], config, source)
     write_params_run(workdir, config, params, ema_params)
+    write_init_record(workdir, init_workdir, init_step=int(step), source_head=source)
     return {"init": str(init_workdir), "init_step": step, "source_head": source, "heads": list(strategies),
             "workdir": str(workdir)}

@@ -1,0 +1,42 @@
+r"""GRPO post-training of strategy heads (paper §3.4, Algorithm 2).
+
+    python -m experiments.grpo --config=experiments/configs/grpo_tiny.py --init=runs/tiny_heads \
+        --workdir=runs/tiny_grpo [--config.strategy=aggressive] [--config.train.num_steps=100]
+
+``--init`` is a run directory with the strategy heads (``experiments.transfer_heads``); its model, data layout
+and diffusion settings are used. ``--config.strategy`` is a head, comma-separated heads or ``all`` (every head but
+base), trained one after another into one workdir. A workdir with checkpoints is resumed (finished strategies are
+not rerun). Writes ``config.json``, ``metrics.jsonl``, ``results/<strategy>.json``, ``summary.json`` and
+``checkpoints/`` (loadable by ``experiments.evaluate --workdir``).
+"""
+
+from __future__ import annotations
+
+import json
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from mdiff_jax.training.console import quiet_libraries
+from mdiff_jax.training.grpo_run import run_grpo
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "GRPO config file", lock_config=True)
+_INIT = flags.DEFINE_string("init", None, "run directory with the strategy heads (experiments.transfer_heads)")
+_WORKDIR = flags.DEFINE_string("workdir", None, "run directory (resumed if it holds checkpoints)")
+flags.mark_flags_as_required(["config", "init", "workdir"])
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+    quiet_libraries()
+    summary = run_grpo(_CONFIG.value, _INIT.value, _WORKDIR.value)
+    brief = {k: summary[k] for k in ("strategy", "steps", "wall_s", "params_sha256")}
+    brief["reward"] = {name: {"before": r["reward_before"], "after": r["reward_after"]}
+                       for name, r in summary["strategies"].items()}
+    print(json.dumps(brief, sort_keys=True))
+
+
+if __name__ == "__main__":
+    logging.set_verbosity(logging.INFO)
+    app.run(main)

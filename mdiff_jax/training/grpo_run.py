@@ -1,0 +1,400 @@
+"""GRPO post-training of strategy heads as one resumable run (paper §3.4, Appendix A.2 Algorithm 2).
+
+``run_grpo(config, init_workdir, workdir)`` loads a K-head run (``experiments.transfer_heads`` output, or any run
+directory), and trains the heads named by ``config.strategy`` one after another into ONE workdir: each with
+:func:`mdiff_jax.rl.grpo.make_grpo_step` on batches of the training scenes, the old policy synchronised after every
+policy epoch (``grpo.steps_per_epoch`` steps; 0 = one pass over the training scenes) and the head's EMA updated after
+every step (by the step). The final checkpoint holds every trained head; every other leaf is the init's, bitwise.
+
+Config (``experiments/configs/grpo_tiny.py``): ``strategy`` (a head, comma-separated heads, or ``all`` = every head
+but ``base``), ``seed``, ``init_from`` (``ema_params`` | ``params``: the tree of the init checkpoint GRPO starts
+from; both the trained and the EMA tree start as it), ``grpo`` (:func:`mdiff_jax.rl.config.grpo_config`),
+``train`` (``batch_size`` scenes per step, ``num_steps`` per strategy, ``log_every``, ``checkpoint_every``,
+``keep_checkpoints``, ``async_checkpoints``), ``eval`` (``num_scenes`` held-out scenes, ``batch_size``, ``seed``,
+``sde_samples``) and optionally ``data`` / ``model`` / ``diffusion``. The model, the data layout and the diffusion
+settings are the init run's (its ``config.json``); a field the GRPO config states explicitly must equal the init's,
+or the run stops naming it, except the data source fields (:data:`DATA_SOURCE_FIELDS`; an empty ``dir`` /
+``eval_dir`` keeps the init's). The training and held-out scenes are the pre-training ones: ``data.dir`` when set,
+else the synthetic scenes found in the init run or the runs it descends from (``init.json`` records), else
+generated into ``<workdir>/data`` (the same scenes: same count, seed and layout).
+
+Workdir (the run-directory layout of :mod:`mdiff_jax.training.run_dir`, so ``load_params`` and
+``experiments.evaluate --workdir`` read it): ``config.json`` (the init's model / data / diffusion + the GRPO
+blocks), ``init.json``, ``checkpoints/<global step>/state``, ``metrics.jsonl`` (one line per log step, with
+``strategy`` and ``strategy_step``), ``results/<strategy>.json`` (written when a strategy is done) and
+``summary.json`` (all strategies). The checkpointed state is the pre-training layout (``params``, ``ema_params``,
+``opt_state``, ``step``, ``rng``, ``data_position``) plus ``old_head``, ``ref_head`` and ``grpo`` (the strategy in
+progress, its step and PRNG key); ``opt_state`` holds one head optimizer state per strategy of the run, so the
+saved structure does not depend on which strategy is in progress.
+
+Resume: a workdir with checkpoints continues from the latest readable one; a strategy with its results file whose
+training the checkpoint covers is not rerun; the strategy in progress continues from its step, data position, old
+head and optimizer state, bit for bit as an uninterrupted run. Each strategy's randomness is
+``fold_in(key(seed), strategy id)`` and its data order starts at the first batch, so a head's result does not depend
+on which other heads the run trains, nor in which order.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from mdiff_jax.data.loader import BatchIterator, DataPosition, steps_per_epoch
+from mdiff_jax.eval.head_eval import evaluate_head
+from mdiff_jax.model import network
+from mdiff_jax.rl import grpo, rewards
+from mdiff_jax.rl.config import validate_grpo_config
+from mdiff_jax.training import checkpoint as ckpt
+from mdiff_jax.training import run_dir
+from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
+from mdiff_jax.training.pretrain import prepare_data, to_host
+
+ALL = "all"
+BASE = "base"
+INIT_FROM = ("ema_params", "params")
+# config.data fields a GRPO config may set to something else than the init run's (where the scenes are read from);
+# every other data field is the layout, which must match.
+DATA_SOURCE_FIELDS = ("dir", "eval_dir", "skip_bad", "prefetch", "num_workers")
+# What a resumed run must share with the run that created the workdir.
+RUN_KEYS = ("model", "data", "diffusion", "grpo", "strategy", "init", "init_from", "seed")
+RESULTS_DIR = "results"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Config
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def resolve_strategies(spec: str, heads) -> tuple[str, ...]:
+    """The heads a run trains, in order: ``spec`` is a head name, comma-separated names, or ``all`` (every head of
+    ``heads`` except ``base``).
+
+    Raises:
+        ValueError: naming a strategy that is not one of ``heads`` (and listing them), or an empty / repeated one.
+    """
+    heads = tuple(heads)
+    if str(spec).strip() == ALL:
+        names = tuple(h for h in heads if h != BASE)
+    else:
+        names = tuple(n.strip() for n in str(spec).split(",") if n.strip())
+    if not names:
+        raise ValueError(f"strategy {spec!r} names no head to train; the heads are {', '.join(heads)}")
+    for name in names:
+        if name not in heads:
+            raise ValueError(f"strategy {name!r} is not a head of the init run (its heads: {', '.join(heads)})")
+    if len(set(names)) != len(names):
+        raise ValueError(f"strategy {spec!r} names a head twice")
+    return names
+
+
+def _check_explicit(block: str, given, init) -> None:
+    for key in given:
+        if key not in init:
+            raise ValueError(f"{block}.{key} is not a field of the init run's config")
+        mine, theirs = given[key], init[key]
+        if isinstance(mine, (list, tuple)) and isinstance(theirs, (list, tuple)):
+            mine, theirs = list(mine), list(theirs)
+        if mine != theirs:
+            raise ValueError(f"{block}.{key} = {given[key]!r} differs from the init run's {init[key]!r}: the model "
+                             "config comes from --init; drop the field or use a matching init")
+
+
+def make_run_config(config, init_workdir) -> ml_collections.ConfigDict:
+    """The config of the GRPO run: the init run's ``model``, ``data`` (layout and source) and ``diffusion``, with
+    the GRPO config's ``grpo``, ``train``, ``eval``, ``strategy``, ``seed``, ``init_from`` and data source overrides.
+
+    Raises:
+        ValueError: a field the GRPO config states differs from the init run's (named), or an invalid setting.
+    """
+    init_config = run_dir.read_config(init_workdir)
+    for block in ("model", "diffusion"):
+        if block in config:
+            _check_explicit(block, config[block], init_config[block])
+    out = ml_collections.ConfigDict(init_config.to_dict())
+    data = out.data
+    for key, value in (config.data.items() if "data" in config else ()):
+        if key in DATA_SOURCE_FIELDS:
+            if value or key not in ("dir", "eval_dir"):
+                data[key] = value
+        else:
+            _check_explicit("data", {key: value}, init_config.data)
+    out.model.strategies = tuple(init_config.model.strategies)
+    out.data_seed = int(init_config.get("data_seed", init_config.seed))  # the synthetic scenes' seed
+    out.seed = int(config.seed)
+    out.init = str(Path(init_workdir).absolute())
+    out.init_from = str(config.init_from)
+    out.strategy = str(config.strategy)
+    for block in ("grpo", "train", "eval"):
+        out[block] = ml_collections.ConfigDict(config[block].to_dict())
+    _validate(out)
+    return out
+
+
+def _validate(config) -> None:
+    validate_grpo_config(config.grpo)
+    if config.init_from not in INIT_FROM:
+        raise ValueError(f"init_from must be one of {INIT_FROM}, got {config.init_from!r}")
+    for name in resolve_strategies(config.strategy, config.model.strategies):
+        rewards.strategy_weights(config.grpo.rewards, name)  # every trained head has reward weights
+    t = config.train
+    for key in ("batch_size", "num_steps", "log_every", "checkpoint_every"):
+        if int(t[key]) < 1:
+            raise ValueError(f"train.{key} must be >= 1, got {t[key]}")
+    if int(config.grpo.get("steps_per_epoch", 0)) < 0:
+        raise ValueError(f"grpo.steps_per_epoch must be >= 0, got {config.grpo.steps_per_epoch}")
+    if int(config.eval.num_scenes) < 1:
+        raise ValueError(f"eval.num_scenes must be >= 1, got {config.eval.num_scenes}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Checkpointed state <-> the GRPO step's state
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _int(value: int) -> np.ndarray:
+    return np.asarray(value, np.int32)  # a 0-d array (orbax restores into arrays, not numpy scalars)
+
+
+def _fresh_checkpoint(config, params, strategies) -> dict:
+    """The checkpoint structure of a run (host arrays), before any step: also the restore target."""
+    params = jax.tree.map(np.asarray, params)
+    head = params["decoder"]["heads"][strategies[0]]
+    key = lambda k: np.asarray(jax.random.key_data(k))  # noqa: E731
+    return {
+        "params": params,
+        "ema_params": params,
+        "opt_state": {s: to_host(grpo.make_grpo_optimizer(config, params, s).init(params)) for s in strategies},
+        "old_head": head,
+        "ref_head": head,
+        "step": _int(0),
+        "rng": key(jax.random.key(int(config.seed))),
+        "data_position": {"epoch": _int(0), "index": _int(0)},
+        "grpo": {"strategy": _int(-1), "step": _int(0), "rng": key(jax.random.key(int(config.seed)))},
+    }
+
+
+def _strategy_rng(config, strategy: str) -> jax.Array:
+    return jax.random.fold_in(jax.random.key(int(config.seed)), network.strategy_index(config, strategy))
+
+
+def _copy_to_device(tree):
+    """Fresh device buffers (the step donates its state; a view of host memory must never be donated)."""
+    return jax.tree.map(lambda x: jnp.array(x, copy=True), tree)
+
+
+def _core_state(saved: dict, strategy: str) -> dict:
+    """The GRPO step's state for ``strategy`` from a checkpoint of the same strategy."""
+    return _copy_to_device({
+        "params": saved["params"], "ema_params": saved["ema_params"], "opt_state": saved["opt_state"][strategy],
+        "old_head": saved["old_head"], "ref_head": saved["ref_head"], "step": saved["grpo"]["step"],
+        "rng": saved["grpo"]["rng"],
+    })
+
+
+def _new_core_state(config, saved: dict, strategy: str) -> dict:
+    """The GRPO step's state at the start of ``strategy``: the current trees, fresh optimizer / old / ref heads."""
+    state = grpo.init_grpo_state(config, _copy_to_device(saved["params"]), strategy, _strategy_rng(config, strategy))
+    state["ema_params"] = _copy_to_device(saved["ema_params"])
+    return state
+
+
+def _to_checkpoint(saved: dict, core: dict, index: int, strategy: str, global_step: int,
+                   position: DataPosition) -> dict:
+    """The checkpoint tree (host copies) after a step of ``strategy``."""
+    host = to_host(core)
+    return dict(
+        saved,
+        params=host["params"], ema_params=host["ema_params"],
+        opt_state={**saved["opt_state"], strategy: host["opt_state"]},
+        old_head=host["old_head"], ref_head=host["ref_head"],
+        step=_int(global_step),
+        data_position={"epoch": _int(position.epoch), "index": _int(position.index)},
+        grpo={"strategy": _int(index), "step": host["step"], "rng": host["rng"]},
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The run
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _result_path(workdir: Path, strategy: str) -> Path:
+    return workdir / RESULTS_DIR / f"{strategy}.json"
+
+
+def _finished(workdir: Path, strategies, saved: dict | None) -> dict:
+    """{strategy: result} of the strategies whose results exist and whose training ``saved`` covers."""
+    done = {}
+    index = -1 if saved is None else int(saved["grpo"]["strategy"])
+    step = 0 if saved is None else int(saved["grpo"]["step"])
+    for i, name in enumerate(strategies):
+        try:
+            result = json.loads(_result_path(workdir, name).read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if i < index or (i == index and step >= int(result.get("steps", 0))):
+            done[name] = result
+    return done
+
+
+def policy_epoch_steps(config, num_train_scenes: int) -> int:
+    """Steps between old-policy syncs: ``grpo.steps_per_epoch``, or one pass over the training scenes when 0."""
+    steps = int(config.grpo.get("steps_per_epoch", 0))
+    return steps if steps > 0 else max(1, steps_per_epoch(num_train_scenes, int(config.train.batch_size)))
+
+
+def _evaluate(config, init_params, params, strategy: str, eval_set, metrics_log: MetricsLog) -> dict:
+    e = config.eval
+    kwargs = dict(num=int(e.num_scenes), batch_size=int(e.batch_size), seed=int(e.seed),
+                  sde_samples=int(e.sde_samples))
+    stats = evaluate_head(config, {"before": init_params, "after": params}, strategy, eval_set, **kwargs)
+    before, after = stats["before"], stats["after"]
+    logged = [r for r in metrics_log.read() if r.get("strategy") == strategy]
+    result = {
+        "strategy": strategy,
+        "reward_before": before["reward"],
+        "reward_after": after["reward"],
+        "before": before,
+        "after": after,
+        "eval_num_scenes": before["num_scenes"],
+        "train_reward_first": logged[0]["reward_mean"] if logged else None,
+        "train_reward_last": logged[-1]["reward_mean"] if logged else None,
+    }
+    if "reward_sde" in before:
+        result["reward_sde_before"], result["reward_sde_after"] = before["reward_sde"], after["reward_sde"]
+    return result
+
+
+def _train_strategy(config, strategy: str, index: int, core: dict, saved: dict, global_step: int,
+                    position: DataPosition, train_set, checkpointer, metrics_log: MetricsLog, progress: Progress,
+                    epoch_steps: int):
+    """Runs ``strategy`` from ``core['step']`` to ``train.num_steps``; returns (core, saved, global step)."""
+    t = config.train
+    batch_size, num_steps = int(t.batch_size), int(t.num_steps)
+    step_fn = grpo.make_grpo_step(config, strategy)
+    start = int(core["step"])
+    if start >= num_steps:
+        return core, saved, global_step
+    t_window, examples_window = time.perf_counter(), 0
+    with BatchIterator(train_set, batch_size, seed=int(config.seed), start=position, prefetch=config.data.prefetch,
+                       num_workers=config.data.num_workers) as batches:
+        for k in range(start, num_steps):
+            batch, position = next(batches)
+            core, metrics = step_fn(core, batch)
+            done, global_step = k + 1, global_step + 1
+            synced = done % epoch_steps == 0
+            if synced:
+                core = grpo.sync_old_policy(core, strategy)
+            examples_window += batch_size
+            if done % int(t.log_every) == 0 or done == num_steps:
+                metrics = {name: float(v) for name, v in jax.device_get(metrics).items()}
+                now = time.perf_counter()
+                metrics["examples_per_sec"] = examples_window / max(now - t_window, 1e-9)
+                t_window, examples_window = now, 0
+                metrics_log.write({"step": global_step, "strategy": strategy, "strategy_step": done,
+                                   "policy_epoch": done // epoch_steps, "old_policy_synced": synced, **metrics})
+                logging.info("%s %s", strategy, progress.line(
+                    global_step, reward=metrics["reward_mean"], adv_abs=metrics["adv_abs_mean"],
+                    clip=metrics["clip_fraction"], kl_old=metrics["kl_old"],
+                    degenerate=metrics["degenerate_fraction"]))
+            if done % int(t.checkpoint_every) == 0 or done == num_steps:
+                saved = _to_checkpoint(saved, core, index, strategy, global_step, position)
+                checkpointer.save(global_step, saved)
+    return core, saved, global_step
+
+
+def run_grpo(config, init_workdir, workdir) -> dict:
+    """GRPO of the heads ``config.strategy`` from the run ``init_workdir`` into ``workdir`` (resumed if it holds
+    checkpoints); returns ``summary.json``'s dict. See the module docstring."""
+    workdir, init_workdir = Path(workdir), Path(init_workdir)
+    config = make_run_config(config, init_workdir)
+    strategies = resolve_strategies(config.strategy, config.model.strategies)
+    init_state, init_step = run_dir.load_state_tree(init_workdir)
+    init_params = jax.tree.map(np.asarray, init_state[config.init_from])
+    missing = [s for s in strategies if s not in init_params["decoder"]["heads"]]
+    if missing:
+        raise ValueError(f"{init_workdir}: the checkpoint has no head {missing[0]!r}")
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    run_dir.check_workdir(config, workdir, keys=RUN_KEYS)
+    run_dir.write_config(workdir, config)
+    run_dir.write_init_record(workdir, init_workdir, init_step=int(init_step), init_from=config.init_from)
+    data_config = ml_collections.ConfigDict({"seed": config.data_seed, "data": config.data.to_dict()})
+    run_data = prepare_data(data_config, workdir, search=run_dir.init_chain(init_workdir))
+    epoch_steps = policy_epoch_steps(config, len(run_data.train))
+
+    t = config.train
+    checkpointer = ckpt.Checkpointer(workdir, int(t.keep_checkpoints), bool(t.async_checkpoints))
+    metrics_log = MetricsLog(workdir)
+    saved = _fresh_checkpoint(config, init_params, strategies)
+    restored = checkpointer.restore(saved) if checkpointer.latest_step() is not None else None
+    if checkpointer.latest_step() is not None and restored is None:
+        raise RuntimeError(f"{checkpointer.directory}: no checkpoint could be restored")
+    if restored is not None:
+        saved, start_step = restored
+        metrics_log.truncate_after(start_step)
+        logging.info("resumed from %s at step %d", checkpointer.directory / str(start_step), start_step)
+    else:
+        start_step = 0
+        metrics_log.truncate_after(0)  # lines of a run killed before its first checkpoint
+    current = int(saved["grpo"]["strategy"])
+    results = _finished(workdir, strategies, restored[0] if restored else None)
+    remaining = sum(int(t.num_steps) - (int(saved["grpo"]["step"]) if i == current else 0)
+                    for i, s in enumerate(strategies) if s not in results)
+    progress = Progress(start_step + max(remaining, 0), start_step, int(t.batch_size))
+
+    t_start = time.perf_counter()
+    global_step = start_step
+    for index, strategy in enumerate(strategies):
+        if strategy in results:
+            logging.info("%s: finished in an earlier run, not rerun", strategy)
+            continue
+        t_strategy = time.perf_counter()
+        if index == current:
+            core = _core_state(saved, strategy)
+            position = DataPosition(int(saved["data_position"]["epoch"]), int(saved["data_position"]["index"]))
+        elif index > current:
+            core, position = _new_core_state(config, saved, strategy), DataPosition()
+        else:  # trained before the checkpoint's strategy, results lost: its head in ``saved`` is final
+            core = None
+        if core is not None:
+            core, saved, global_step = _train_strategy(config, strategy, index, core, saved, global_step, position,
+                                                       run_data.train, checkpointer, metrics_log, progress,
+                                                       epoch_steps)
+            if int(saved["grpo"]["strategy"]) != index:  # nothing left to train: record that the strategy is done
+                saved = _to_checkpoint(saved, core, index, strategy, global_step, position)
+                checkpointer.save(global_step, saved)
+        checkpointer.wait()
+        result = _evaluate(config, init_params, saved["ema_params"], strategy, run_data.eval, metrics_log)
+        result["steps"] = int(saved["grpo"]["step"]) if int(saved["grpo"]["strategy"]) == index else int(t.num_steps)
+        result["wall_s"] = time.perf_counter() - t_strategy
+        (workdir / RESULTS_DIR).mkdir(exist_ok=True)
+        write_json_atomic(_result_path(workdir, strategy), result)
+        results[strategy] = json.loads(_result_path(workdir, strategy).read_text())
+        logging.info("%s: reward %.4g -> %.4g on %d held-out scenes", strategy, result["reward_before"],
+                     result["reward_after"], result["eval_num_scenes"])
+    checkpointer.close()
+
+    summary = {
+        "strategy": config.strategy,
+        "strategies": {s: results[s] for s in strategies},
+        "init": config.init,
+        "init_step": int(init_step),
+        "init_from": config.init_from,
+        "steps": int(saved["step"]),
+        "policy_epoch_steps": epoch_steps,
+        "wall_s": time.perf_counter() - t_start,
+        "params_sha256": ckpt.tree_sha256(saved["ema_params"], saved["params"]),
+        "resumed_from_step": start_step if restored is not None else None,
+    }
+    if len(strategies) == 1:  # a one-head run also has that head's figures at the top level
+        summary.update({k: v for k, v in results[strategies[0]].items() if k != "strategy"})
+    write_json_atomic(workdir / "summary.json", summary)
+    return summary

@@ -1,0 +1,204 @@
+"""The GRPO experiment (``mdiff_jax.training.grpo_run``, ``experiments.grpo``) on the micro model: outputs, the
+head-only guarantee across strategies, resume without rerunning finished strategies, and the refusals.
+
+One module-scoped run (aggressive then conservative, 3 steps each, G 4, B 2) serves most tests; the init is a
+random-weights micro run with synthetic scenes, transferred to four heads.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from mdiff_jax.model import network
+from mdiff_jax.training import checkpoint, run_dir
+from mdiff_jax.training.grpo_run import run_grpo
+from mdiff_jax.training.pretrain import prepare_data
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from experiments.configs.grpo_tiny import get_config as grpo_tiny_config  # noqa: E402
+from tests.configs.micro import get_config as micro_config  # noqa: E402
+
+HEADS = ["base", "aggressive", "conservative", "comfortable"]
+TRAINED = ("aggressive", "conservative")
+# The micro settings, as config overrides (used in-process and on the command line alike).
+OVERRIDES = {
+    "grpo.group_size": 4, "grpo.mc_samples": 2, "grpo.learning_rate": 1e-2, "grpo.steps_per_epoch": 2,
+    "train.batch_size": 2, "train.num_steps": 3, "train.log_every": 1, "train.checkpoint_every": 1,
+    "train.keep_checkpoints": 10, "train.async_checkpoints": False,
+    "eval.num_scenes": 4, "eval.batch_size": 4, "eval.sde_samples": 0,  # the command-line test covers it
+}
+
+
+def _grpo_config(strategy: str) -> ml_collections.ConfigDict:
+    c = grpo_tiny_config()
+    c.strategy = strategy
+    for key, value in OVERRIDES.items():
+        block, field = key.split(".")
+        c[block][field] = value
+    return c
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """{'pre', 'heads', 'grpo'}: a micro run with synthetic scenes, its 4-head transfer, and GRPO of two heads."""
+    root = tmp_path_factory.mktemp("grpo_run")
+    config = micro_config()
+    config.data.num_synthetic = 8
+    prepare_data(config, root / "pre")  # the scenes a pre-training run would have generated
+    run_dir.write_params_run(root / "pre", config, network.random_params(config, 0))
+    run_dir.transfer_heads(root / "pre", root / "heads", HEADS)
+    run_grpo(_grpo_config(",".join(TRAINED)), root / "heads", root / "grpo")
+    return {"pre": root / "pre", "heads": root / "heads", "grpo": root / "grpo"}
+
+
+def _leaves(tree) -> dict:
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+def _in_head(path: str, heads) -> bool:
+    return any(path.startswith(f"['decoder']['heads']['{h}']") for h in heads)
+
+
+def test_outputs_name_every_figure_and_the_data_is_reused(runs):
+    work = runs["grpo"]
+    records = [json.loads(line) for line in (work / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6]
+    assert [(r["strategy"], r["strategy_step"]) for r in records] == [
+        (s, k) for s in TRAINED for k in (1, 2, 3)]
+    assert [r["old_policy_synced"] for r in records[:3]] == [False, True, False]  # steps_per_epoch = 2
+    for key in ("reward_mean", "reward_std", "adv_mean", "adv_std", "adv_abs_mean", "ratio_mean", "ratio_min",
+                "ratio_max", "clip_fraction", "kl_old", "degenerate_fraction", "head_grad_norm", "loss",
+                "examples_per_sec"):
+        assert all(np.isfinite(r[key]) for r in records), key
+    for term in ("velocity", "acceleration", "following_distance", "collision", "off_road", "speeding"):
+        assert f"reward/{term}_mean" in records[0] and f"reward/{term}_std" in records[0], term
+    assert records[0]["ratio_mean"] == 1.0 and records[0]["clip_fraction"] == 0.0  # on-policy first step
+
+    summary = json.loads((work / "summary.json").read_text())
+    assert summary["strategy"] == "aggressive,conservative" and list(summary["strategies"]) == list(TRAINED)
+    assert summary["steps"] == 6 and len(summary["params_sha256"]) == 64
+    for name in TRAINED:
+        result = summary["strategies"][name]
+        assert result["strategy"] == name and result["steps"] == 3
+        for when in ("before", "after"):
+            for key in ("velocity", "acceleration", "jerk", "following_distance", "collision_rate",
+                        "offroad_rate", "reward"):
+                assert key in result[when], (name, when, key)
+        assert result["reward_before"] == result["before"]["reward"]
+        assert result["reward_after"] == result["after"]["reward"]
+    assert json.loads((work / "results" / "aggressive.json").read_text()) == summary["strategies"]["aggressive"]
+    # The scenes are the pre-training run's, found through the transfer's init.json: nothing was generated.
+    assert not (work / "data").exists()
+    assert json.loads((work / "init.json").read_text())["init"] == str(runs["heads"].absolute())
+
+
+def test_only_the_trained_heads_change(runs):
+    init_config, init_ema = run_dir.load_params(runs["heads"])
+    config, ema = run_dir.load_params(runs["grpo"])
+    _, raw = run_dir.load_params(runs["grpo"], ema=False)
+    assert tuple(config.model.strategies) == tuple(HEADS)
+    assert config.model.to_dict() == init_config.model.to_dict()
+    before = _leaves(init_ema)
+    for tree in (_leaves(raw), _leaves(ema)):
+        assert tree.keys() == before.keys()
+        for path, value in tree.items():
+            if _in_head(path, TRAINED):
+                continue
+            assert value.dtype == before[path].dtype
+            assert value.tobytes() == before[path].tobytes(), path  # bitwise, base and comfortable included
+        for head in TRAINED:
+            changed = [p for p in tree if _in_head(p, (head,)) and not np.array_equal(tree[p], before[p])]
+            assert changed, head
+
+
+def test_resume_mid_strategy_does_not_rerun_finished_ones(runs, tmp_path):
+    work = tmp_path / "grpo"
+    shutil.copytree(runs["grpo"], work)
+    # As if killed after the first step of 'conservative' had been checkpointed (global step 4).
+    for step in (5, 6):
+        shutil.rmtree(work / "checkpoints" / str(step))
+    (work / "results" / "conservative.json").unlink()
+    (work / "summary.json").unlink()
+    aggressive_result = (work / "results" / "aggressive.json").read_bytes()
+    lines = (work / "metrics.jsonl").read_text().splitlines()
+    with (work / "metrics.jsonl").open("a") as f:
+        f.write('{"step": 5, "strategy": "conservative", "reward_mean": 99.0}\n')  # a line of the killed run
+
+    summary = run_grpo(_grpo_config(",".join(TRAINED)), runs["heads"], work)
+    assert summary["resumed_from_step"] == 4
+    assert (work / "results" / "aggressive.json").read_bytes() == aggressive_result  # not rerun
+    after = (work / "metrics.jsonl").read_text().splitlines()
+    assert after[:4] == lines[:4] and [json.loads(line)["step"] for line in after] == [1, 2, 3, 4, 5, 6]
+    # The resumed strategy continued from its step, data position, old head and optimizer state: bit-identical.
+    original = json.loads((runs["grpo"] / "summary.json").read_text())
+    assert summary["params_sha256"] == original["params_sha256"]
+
+    # A finished run run again trains nothing and changes nothing.
+    again = run_grpo(_grpo_config(",".join(TRAINED)), runs["heads"], work)
+    assert again["params_sha256"] == original["params_sha256"] and again["resumed_from_step"] == 6
+    assert (work / "metrics.jsonl").read_text().splitlines() == after
+
+
+def test_refusals_name_the_problem(runs, tmp_path):
+    with pytest.raises(ValueError, match=r"'sporty' is not a head of the init run.*aggressive"):
+        run_grpo(_grpo_config("aggressive,sporty"), runs["heads"], tmp_path / "a")
+    assert not (tmp_path / "a").exists()
+
+    mismatch = _grpo_config("aggressive")
+    mismatch.model = ml_collections.ConfigDict({"hidden_dim": 16})
+    with pytest.raises(ValueError, match="model.hidden_dim"):
+        run_grpo(mismatch, runs["heads"], tmp_path / "b")
+
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="refusing to overwrite"):
+        run_grpo(_grpo_config("aggressive"), runs["heads"], foreign)
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+
+    with pytest.raises(ValueError, match="strategy"):  # the workdir's run trained other heads
+        run_grpo(_grpo_config("comfortable"), runs["heads"], runs["grpo"])
+
+
+def _python(*args: str) -> subprocess.CompletedProcess:
+    result = subprocess.run([sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=900,
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def test_command_line_one_head_and_evaluate(runs, tmp_path):
+    work = tmp_path / "cons"
+    flags = [f"--config.{k}={v}" for k, v in OVERRIDES.items() if k not in ("train.checkpoint_every",
+                                                                             "eval.sde_samples")]
+    result = _python("experiments.grpo", "--config=experiments/configs/grpo_tiny.py", f"--init={runs['heads']}",
+                     f"--workdir={work}", "--config.strategy=conservative", "--config.train.checkpoint_every=2",
+                     "--config.eval.sde_samples=2", *flags)
+    assert "conservative step 3/3" in result.stderr and "ETA" in result.stderr
+    assert sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit()) == [2, 3]
+    summary = json.loads((work / "summary.json").read_text())
+    assert summary["strategy"] == "conservative"
+    for key in ("reward_before", "reward_after", "before", "after", "reward_sde_before", "reward_sde_after"):
+        assert key in summary, key
+    assert np.isfinite(summary["reward_sde_after"])
+    # A head's result does not depend on the heads trained before it in the same run.
+    _, alone = run_dir.load_params(work, ema=False)
+    _, both = run_dir.load_params(runs["grpo"], ema=False)
+    assert checkpoint.tree_sha256(alone["decoder"]["heads"]["conservative"]) == checkpoint.tree_sha256(
+        both["decoder"]["heads"]["conservative"])
+
+    out = tmp_path / "table1.json"
+    _python("experiments.evaluate", "--mode=open_loop", f"--workdir={work}",
+            f"--data={runs['pre'] / 'data' / 'eval'}", f"--out={out}")
+    assert set(json.loads(out.read_text())["strategies"]) == set(HEADS)
