@@ -22,8 +22,9 @@ flags.DEFINE_string("out", None, "Output folder.", required=True)
 flags.DEFINE_integer("num", 1000, "Number of scenes.", lower_bound=1)
 flags.DEFINE_integer("seed", 0, "Dataset seed.")
 flags.DEFINE_integer("workers", 2, "Worker processes (1: generate in this process).", lower_bound=1)
-flags.DEFINE_integer("batch_size", 64, "Scenes simulated together (64: the fastest per scene).", lower_bound=1)
-flags.DEFINE_bool("compress", True, "zlib-compress the npz members (about 4x smaller files, 3-4x slower writing).")
+flags.DEFINE_integer("batch_size", generator.BATCH_SIZE, "Scenes simulated together (also the scenes per worker task).",
+                     lower_bound=1)
+flags.DEFINE_bool("compress", True, "Deflate the npz members (level 1: about 4x smaller files for ~3 ms per scene).")
 flags.DEFINE_enum("road_type", None, [t.name.lower() for t in roads.RoadType], "Only this road type (default: mixture).")
 flags.DEFINE_enum("style", None, list(drivers.STYLE_NAMES), "Only this ego driving style (default: mixture).")
 

@@ -61,21 +61,27 @@ def build_tracks(geom, packed: dict, b: int, records: dict, pop: traffic.Populat
     window = slice(start, start + steps)
     rec = {name: np.swapaxes(records[name][window, b], 0, 1) for name in records}  # [agents, T]
     p, k, d, dd, v = rec["p"][:n], rec["k"][:n], rec["d"][:n], rec["dd"][:n], rec["v"][:n]
-    section = np.take_along_axis(packed["route_sec"][b, :n], k, axis=1)
-    station = p - np.take_along_axis(packed["path_start"][b, :n], k, 1) + np.take_along_axis(packed["route_entry"][b, :n], k, 1)
-    xy, ref_heading, curvature = geom.pose(section, station, d)
+    rows = np.arange(n)[:, None]
+    section = packed["route_sec"][b, :n][rows, k]
+    station = p - packed["path_start"][b, :n][rows, k] + packed["route_entry"][b, :n][rows, k]
+    # geom.pose(section, station, d), sharing the sines and cosines with the velocity below (same arithmetic).
+    index, frac = geom._locate(section, station)
+    ref_heading = geom._interpolate(geom.heading, index, frac)
+    curvature = geom._interpolate(geom.curvature, index, frac)
+    ref_xy = geom._interpolate(geom.points, index, frac)
+    cos_ref, sin_ref = np.cos(ref_heading), np.sin(ref_heading)
+    xy = _planar(ref_xy[..., 0] + d * -sin_ref, ref_xy[..., 1] + d * cos_ref)
     stretch = 1.0 - curvature * d
-    tangent = np.stack([np.cos(ref_heading), np.sin(ref_heading)], -1)
-    normal = np.stack([-np.sin(ref_heading), np.cos(ref_heading)], -1)
-    velocity = v[..., None] * (stretch[..., None] * tangent + dd[..., None] * normal)
+    velocity = _planar(v * (stretch * cos_ref + dd * -sin_ref), v * (stretch * sin_ref + dd * cos_ref))
     heading = geometry.wrap_angle(ref_heading + np.arctan2(dd, stretch))
     road_valid = rec["active"][:n]
     # The simulated point is the rear axle; other agents are reported by their box centre (position and velocity:
     # the centre also moves with the yaw rate), the ego by its axle.
-    offset = ((pop.front - pop.rear) / 2)[:, None, None]
-    centre = xy + offset * np.stack([np.cos(heading), np.sin(heading)], -1)
-    yaw_rate = _yaw_rate(heading, road_valid)
-    centre_velocity = velocity + offset * yaw_rate[..., None] * np.stack([-np.sin(heading), np.cos(heading)], -1)
+    offset = ((pop.front - pop.rear) / 2)[:, None]
+    cos_h, sin_h = np.cos(heading), np.sin(heading)
+    centre = _planar(xy[..., 0] + offset * cos_h, xy[..., 1] + offset * sin_h)
+    turn = offset * _yaw_rate(heading, road_valid)
+    centre_velocity = _planar(velocity[..., 0] + turn * -sin_h, velocity[..., 1] + turn * cos_h)
     lane_key = np.where(road_valid, section * geom.slot_offset.shape[1] + rec["slot"][:n], -1)
 
     q = len(pop.pedestrian_routes)
@@ -108,15 +114,24 @@ def build_tracks(geom, packed: dict, b: int, records: dict, pop: traffic.Populat
     )
 
 
+def _planar(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """[..., 2] from x and y components."""
+    out = np.empty(x.shape + (2,), np.result_type(x, y))
+    out[..., 0], out[..., 1] = x, y
+    return out
+
+
 def _yaw_rate(heading: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """[N, T] yaw rate from headings: centred differences where both neighbours are valid, one-sided otherwise."""
-    rate = np.diff(np.unwrap(heading, axis=1), axis=1) / clock.DT  # between steps t and t + 1
-    pair = valid[:, 1:] & valid[:, :-1]
-    forward = np.concatenate([np.where(pair, rate, np.nan), np.full((len(rate), 1), np.nan)], axis=1)
-    backward = np.concatenate([np.full((len(rate), 1), np.nan), np.where(pair, rate, np.nan)], axis=1)
-    both = np.stack([forward, backward])
-    count = np.sum(np.isfinite(both), axis=0)
-    return np.where(count > 0, np.nansum(both, axis=0) / np.maximum(count, 1), 0.0)
+    rate = np.diff(geometry.unwrap(heading, axis=1), axis=1) / clock.DT  # between steps t and t + 1
+    pair = valid[:, 1:] & valid[:, :-1] & np.isfinite(rate)
+    # Mean of the valid one-sided rates on either side of each step (0 with none).
+    total, count = np.zeros(heading.shape), np.zeros(heading.shape, np.int64)
+    total[:, :-1] = np.where(pair, rate, 0.0)
+    total[:, 1:] += np.where(pair, rate, 0.0)
+    count[:, :-1] = pair
+    count[:, 1:] += pair
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
 
 
 def ego_box_centres(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -128,7 +143,8 @@ def ego_collisions(tracks: Tracks, margin: float = 0.0) -> np.ndarray:
     """[N, T] bool: the ego's box overlaps agent n's box at step t (separating-axis test on oriented boxes)."""
     centre = ego_box_centres(tracks.ego_xy, tracks.ego_heading)
     reach = np.hypot(traffic.EGO_WIDTH, traffic.EGO_LENGTH) / 2 + np.hypot(*tracks.size.T)[:, None] / 2 + margin
-    near = tracks.valid & (np.linalg.norm(tracks.xy - centre[None], axis=-1) < reach)
+    gap = tracks.xy - centre[None]
+    near = tracks.valid & (np.sqrt(gap[..., 0] ** 2 + gap[..., 1] ** 2) < reach)
     hits = np.zeros_like(near)
     if near.any():
         n, t = np.nonzero(near)
@@ -188,16 +204,15 @@ def lane_table(geom: traffic.SceneGeometry) -> LaneTable:
     """Cuts every road and connector slot of the network into lane segments at its section's breaks."""
     network = geom.network
     max_slots = geom.slot_offset.shape[1]
-    rows = []  # (section, slot, start, end, break index)
+    parts = []  # per section: (section, slot, start, end, break index) of its segments, slot-major
     for i, sec in enumerate(network.sections):
         if sec.kind == SectionKind.WALKWAY:
             continue
-        for slot in range(sec.num_slots):
-            for j in range(len(sec.breaks) - 1):
-                s0, s1 = max(sec.breaks[j], sec.slot_start[slot]), min(sec.breaks[j + 1], sec.slot_end[slot])
-                if s1 - s0 >= 1.0:
-                    rows.append((i, slot, s0, s1, j))
-    section, slot, start, end, break_index = (np.array(col) for col in zip(*rows))
+        s0 = np.maximum(sec.breaks[None, :-1], sec.slot_start[:, None])  # [slots, breaks - 1]
+        s1 = np.minimum(sec.breaks[None, 1:], sec.slot_end[:, None])
+        slots, js = np.nonzero(s1 - s0 >= 1.0)
+        parts.append((np.full(len(slots), i), slots, s0[slots, js], s1[slots, js], js))
+    section, slot, start, end, break_index = (np.concatenate(col) for col in zip(*parts))
     section, slot, break_index = section.astype(np.int64), slot.astype(np.int64), break_index.astype(np.int64)
     stations = start[:, None] + (end - start)[:, None] * np.linspace(0.0, 1.0, DENSE_LANE_POINTS)[None]
     dense, _, _ = geom.pose(np.broadcast_to(section[:, None], stations.shape), stations, geom.slot_offset[section, slot][:, None])
@@ -213,7 +228,9 @@ def lane_table(geom: traffic.SceneGeometry) -> LaneTable:
     ids = {key: n for n, key in enumerate(dict.fromkeys(keys))}
     roadblock = np.array([ids[key] for key in keys])
 
-    index = {(int(s), int(l), int(j)): n for n, (s, l, j) in enumerate(zip(section, slot, break_index))}
+    links_from = {}
+    for link in network.links:
+        links_from.setdefault((link.from_section, link.from_slot), []).append(link)
     by_lane = {}
     for n, (s, l) in enumerate(zip(section, slot)):
         by_lane.setdefault((int(s), int(l)), []).append(n)
@@ -223,15 +240,24 @@ def lane_table(geom: traffic.SceneGeometry) -> LaneTable:
             successors[a, 0] = b
         last = members[-1]
         nexts = []
-        for link in network.links:
-            if link.from_section == s and link.from_slot == l:
-                for m in by_lane.get((link.to_section, link.to_slot), []):
-                    if start[m] - 0.01 <= link.to_station < end[m] - 0.01:
-                        nexts.append(m)
+        for link in links_from.get((s, l), ()):
+            for m in by_lane.get((link.to_section, link.to_slot), []):
+                if start[m] - 0.01 <= link.to_station < end[m] - 0.01:
+                    nexts.append(m)
         successors[last, : min(len(nexts), SIM_SUCCESSORS)] = nexts[:SIM_SUCCESSORS]
-    left = np.array([index.get((int(s), int(l) - 1, int(j)), -1) for s, l, j in zip(section, slot, break_index)])
-    right = np.array([index.get((int(s), int(l) + 1, int(j)), -1) for s, l, j in zip(section, slot, break_index)])
+    # Neighbours: the segment of the slot to the left / right over the same break interval, -1 if none.
     lane_keys = section * max_slots + slot
+    num_breaks = int(break_index.max()) + 1
+    segment_keys = lane_keys * num_breaks + break_index
+    key_order = np.argsort(segment_keys)
+    sorted_keys = segment_keys[key_order]
+
+    def find(keys, valid):
+        pos = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+        return np.where(valid & (sorted_keys[pos] == keys), key_order[pos], -1)
+
+    left = find(segment_keys - num_breaks, slot >= 1)
+    right = find(segment_keys + num_breaks, slot + 1 < max_slots)
     order = np.lexsort((start, lane_keys))
     return LaneTable(
         section=section, slot=slot, start=start, end=end, width=geom.slot_width[section, slot],
@@ -276,7 +302,8 @@ class EgoFrame:
 
 def _padded(rows: np.ndarray, count: int, fill=0, dtype=np.float32) -> np.ndarray:
     """``rows`` [n, ...] in a [count, ...] array padded with ``fill`` (n <= count)."""
-    out = np.full((count,) + rows.shape[1:], fill, dtype)
+    shape = (count,) + rows.shape[1:]
+    out = np.zeros(shape, dtype) if fill == 0 else np.full(shape, fill, dtype)
     out[: len(rows)] = rows[:count]
     return out
 
@@ -301,7 +328,7 @@ def select_neighbours(kind: np.ndarray, valid_now: np.ndarray, distance: np.ndar
     """Rows for the neighbour slots, nearest first: at most 10 pedestrians + bicycles unless slots would stay empty."""
     dynamic = np.flatnonzero(valid_now & (kind != AgentType.STATIC))
     dynamic = dynamic[np.argsort(distance[dynamic], kind="stable")]
-    vulnerable = np.isin(kind[dynamic], (AgentType.PEDESTRIAN, AgentType.BICYCLE))
+    vulnerable = (kind[dynamic] == AgentType.PEDESTRIAN) | (kind[dynamic] == AgentType.BICYCLE)
     first_vru = dynamic[vulnerable][:MAX_VULNERABLE_NEIGHBOURS]
     vehicles = dynamic[~vulnerable][: slots - len(first_vru)]
     more_vru = dynamic[vulnerable][MAX_VULNERABLE_NEIGHBOURS:][: slots - len(first_vru) - len(vehicles)]
@@ -318,7 +345,7 @@ def ego_log(tracks: Tracks, frame: EgoFrame) -> dict:
         "heading": heading,
         "velocity": velocity,
         "accel": np.gradient(velocity, clock.DT, axis=0),
-        "yaw_rate": np.gradient(np.unwrap(heading), clock.DT),
+        "yaw_rate": np.gradient(geometry.unwrap(heading), clock.DT),
     }
 
 
@@ -387,7 +414,8 @@ def assemble(
     scene["static_objects"] = _padded(static_rows.reshape(len(statics), c.static_objects_state_dim), c.static_objects_num)
 
     # Lanes and route lanes: within 100 m, nearest first, 20 points by arc length, light state now.
-    lane_distance = np.linalg.norm(frame.points(lanes.dense), axis=-1).min(axis=1)
+    dense = frame.points(lanes.dense)
+    lane_distance = np.sqrt(dense[..., 0] ** 2 + dense[..., 1] ** 2).min(axis=1)
     light_state = np.where(lanes.light >= 0, lights[np.maximum(lanes.light, 0), now], Light.UNKNOWN)
     on_route = np.isin(lanes.roadblock, route_blocks)
     for prefix, count, points, member in (
@@ -418,7 +446,7 @@ def _sim_lane_records(scene, lanes: LaneTable, route_blocks, lights, frame: EgoF
     # Distance to the logged path (every 1 s), from every 4th dense lane point: ranking only needs metres.
     samples = frame.points(lanes.dense[:, ::4])
     path = ego_path[::10]
-    squared = np.sum((samples[:, :, None, :] - path[None, None]) ** 2, axis=-1)
+    squared = (samples[:, :, None, 0] - path[:, 0]) ** 2 + (samples[:, :, None, 1] - path[:, 1]) ** 2
     path_distance = np.sqrt(squared.min(axis=(1, 2)))
     keep = np.argsort(path_distance, kind="stable")[:SIM_NUM_LANES]
     new_index = np.full(len(path_distance) + 1, -1)
@@ -460,13 +488,19 @@ def _sim_agent_records(scene, tracks, lanes, lane_index, chosen, statics, ego, x
     scene["sim_ego_wheelbase"] = np.float32(traffic.EGO_WHEELBASE)
 
     # Rows: the neighbour slots first (row i = slot i), then every other agent, nearest to the ego's path first.
-    distance = np.where(tracks.valid, np.linalg.norm(tracks.xy - tracks.ego_xy[None], axis=-1), np.inf).min(axis=1)
-    rest = np.setdiff1d(np.flatnonzero(np.isfinite(distance)), chosen)
+    gap = tracks.xy - tracks.ego_xy[None]
+    distance = np.where(tracks.valid, np.sqrt(gap[..., 0] ** 2 + gap[..., 1] ** 2), np.inf).min(axis=1)
+    others = np.isfinite(distance)
+    others[chosen] = False
+    rest = np.flatnonzero(others)  # np.setdiff1d(np.flatnonzero(np.isfinite(distance)), chosen)
     rest = rest[np.argsort(distance[rest], kind="stable")]
     rows = np.concatenate([chosen, rest])[:SIM_NUM_AGENTS].astype(np.int64)
     valid = tracks.valid[rows]
-    state = np.concatenate([xy[rows], heading[rows][..., None], velocity[rows]], -1)
-    scene["sim_agent_state"] = _padded(np.where(valid[..., None], state, 0.0), SIM_NUM_AGENTS)
+    state = np.zeros((SIM_NUM_AGENTS, steps, 5), np.float32)  # rows, then zero padding; zero where invalid
+    n = len(rows)
+    state[:n, :, :2], state[:n, :, 2], state[:n, :, 3:] = xy[rows], heading[rows], velocity[rows]
+    state[:n][~valid] = 0.0
+    scene["sim_agent_state"] = state
     scene["sim_agent_valid"] = _padded(valid, SIM_NUM_AGENTS, False, bool)
     scene["sim_agent_size"] = _padded(tracks.size[rows], SIM_NUM_AGENTS)
     scene["sim_agent_type"] = _padded(tracks.kind[rows], SIM_NUM_AGENTS, -1, np.int32)

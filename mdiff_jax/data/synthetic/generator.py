@@ -17,6 +17,7 @@ from mdiff_jax.data import io
 from mdiff_jax.data.synthetic import assembly, clock, drivers, roads, traffic
 
 MAX_ATTEMPTS = 25  # a scene whose expert collides or runs out of road is redrawn with the next attempt number
+BATCH_SIZE = 128  # scenes simulated together by default: the fastest per scene on a 2-core CPU (64 and 256 slower)
 
 
 @dataclasses.dataclass
@@ -132,7 +133,7 @@ def accepted_worlds(
     seed: int,
     indices: Sequence[int],
     data_config,
-    batch_size: int = 64,
+    batch_size: int = BATCH_SIZE,
     road_type: int | None = None,
     style: int | None = None,
 ) -> list[SimulatedWorld]:
@@ -161,7 +162,7 @@ def generate_scenes(
     seed: int,
     indices: Sequence[int],
     data_config,
-    batch_size: int = 64,
+    batch_size: int = BATCH_SIZE,
     road_type: int | None = None,
     style: int | None = None,
 ) -> list[dict]:
@@ -198,7 +199,7 @@ def write_dataset(
     data_config,
     num_workers: int = 2,
     compress: bool = True,
-    batch_size: int = 64,
+    batch_size: int = BATCH_SIZE,
     road_type: int | None = None,
     style: int | None = None,
     progress: Callable[[int, int, float], None] | None = None,

@@ -5,6 +5,8 @@ Everything is numpy and vectorised over leading axes; angles are radians, length
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -15,21 +17,33 @@ def wrap_angle(angle):
 
 def arc_lengths(points: np.ndarray) -> np.ndarray:
     """Cumulative arc length along the second-to-last axis of ``points`` [..., P, 2] -> [..., P] (0 first)."""
-    steps = np.linalg.norm(np.diff(points, axis=-2), axis=-1)
-    return np.concatenate([np.zeros(steps.shape[:-1] + (1,), steps.dtype), np.cumsum(steps, axis=-1)], axis=-1)
+    step = np.diff(points, axis=-2)
+    if step.shape[-1] == 2:
+        steps = np.sqrt(step[..., 0] ** 2 + step[..., 1] ** 2)  # np.linalg.norm(step, axis=-1), without its overhead
+    else:
+        steps = np.linalg.norm(step, axis=-1)
+    out = np.empty(points.shape[:-1], steps.dtype)
+    out[..., 0] = 0.0
+    np.cumsum(steps, axis=-1, out=out[..., 1:])
+    return out
 
 
-def resample_polyline(points: np.ndarray, num_points: int) -> np.ndarray:
-    """Resamples one polyline [P, 2] to ``num_points`` points equally spaced by arc length (ends kept)."""
-    s = arc_lengths(points)
+def resample_polyline(points: np.ndarray, num_points: int, s: np.ndarray | None = None) -> np.ndarray:
+    """Resamples one polyline [P, 2] to ``num_points`` points equally spaced by arc length (ends kept).
+
+    ``s``: the polyline's :func:`arc_lengths`, if already known.
+    """
+    s = arc_lengths(points) if s is None else s
     targets = np.linspace(0.0, s[-1], num_points)
-    return np.stack([np.interp(targets, s, points[:, 0]), np.interp(targets, s, points[:, 1])], axis=-1)
+    out = np.empty((num_points, 2))
+    out[:, 0], out[:, 1] = np.interp(targets, s, points[:, 0]), np.interp(targets, s, points[:, 1])
+    return out
 
 
 def resample_polyline_by_spacing(points: np.ndarray, spacing: float) -> np.ndarray:
     """Resamples one polyline [P, 2] to the most points with at least ``spacing`` between them, ends kept."""
-    length = arc_lengths(points)[-1]
-    return resample_polyline(points, max(2, int(np.ceil(length / spacing)) + 1))
+    s = arc_lengths(points)
+    return resample_polyline(points, max(2, int(np.ceil(s[-1] / spacing)) + 1), s)
 
 
 def tangent_headings(points: np.ndarray) -> np.ndarray:
@@ -61,12 +75,38 @@ def smooth_connector(
     scale = chord * (1.0 + 0.3 * abs(np.sin(wrap_angle(end_heading - start_heading))))
     t0 = scale * np.array([np.cos(start_heading), np.sin(start_heading)])
     t1 = scale * np.array([np.cos(end_heading), np.sin(end_heading)])
-    u = np.linspace(0.0, 1.0, num_points)[:, None]
-    h00 = 1 - 10 * u**3 + 15 * u**4 - 6 * u**5
-    h10 = u - 6 * u**3 + 8 * u**4 - 3 * u**5
-    h01 = 10 * u**3 - 15 * u**4 + 6 * u**5
-    h11 = -4 * u**3 + 7 * u**4 - 3 * u**5
+    h00, h10, h01, h11 = _hermite_basis(num_points)
     return h00 * start + h10 * t0 + h01 * end + h11 * t1
+
+
+@functools.lru_cache(maxsize=8)
+def _hermite_basis(num_points: int) -> tuple[np.ndarray, ...]:
+    """The quintic Hermite basis [num_points, 1] x 4 of :func:`smooth_connector` (read-only, cached)."""
+    u = np.linspace(0.0, 1.0, num_points)[:, None]
+    basis = (
+        1 - 10 * u**3 + 15 * u**4 - 6 * u**5,
+        u - 6 * u**3 + 8 * u**4 - 3 * u**5,
+        10 * u**3 - 15 * u**4 + 6 * u**5,
+        -4 * u**3 + 7 * u**4 - 3 * u**5,
+    )
+    for h in basis:
+        h.flags.writeable = False
+    return basis
+
+
+def unwrap(p: np.ndarray, axis: int = -1) -> np.ndarray:
+    """np.unwrap(p, axis=axis) for float arrays (the same arithmetic, without its generality's overhead)."""
+    p = np.asarray(p, np.float64)
+    dd = np.diff(p, axis=axis)
+    ddmod = np.mod(dd + np.pi, 2 * np.pi) - np.pi
+    ddmod[(ddmod == -np.pi) & (dd > 0)] = np.pi
+    correction = ddmod - dd
+    correction[np.abs(dd) < np.pi] = 0.0
+    out = p.copy()
+    rest = [slice(None)] * p.ndim
+    rest[axis] = slice(1, None)
+    out[tuple(rest)] = p[tuple(rest)] + np.cumsum(correction, axis=axis)
+    return out
 
 
 def smoothstep5(u):
@@ -79,7 +119,10 @@ def to_frame(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarr
     """Expresses world points [..., 2] in the frame at ``origin`` with x along ``heading``."""
     c, s = np.cos(heading), np.sin(heading)
     d = points - origin
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    x, y = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    out = np.empty(x.shape + (2,), x.dtype)  # np.stack([x, y], -1) without its overhead
+    out[..., 0], out[..., 1] = x, y
+    return out
 
 
 def rotate_vectors(vectors: np.ndarray, angle: float) -> np.ndarray:
@@ -125,19 +168,22 @@ def point_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     """Crossing-number test of points [..., 2] against one simple polygon [V, 2]."""
     x, y = points[..., 0, None], points[..., 1, None]
     x0, y0 = polygon[:, 0], polygon[:, 1]
-    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    x1, y1 = np.concatenate([x0[1:], x0[:1]]), np.concatenate([y0[1:], y0[:1]])  # np.roll(., -1)
     crosses = ((y0 > y) != (y1 > y)) & (x < (x1 - x0) * (y - y0) / np.where(y1 == y0, 1e-12, y1 - y0) + x0)
     return np.count_nonzero(crosses, axis=-1) % 2 == 1
 
 
 def resample_polylines(points: np.ndarray, num_points: int) -> np.ndarray:
     """Resamples many polylines [L, P, 2] to [L, num_points, 2] equally spaced by arc length (vectorised)."""
+    L, P = points.shape[:2]
     s = arc_lengths(points)  # [L, P]
     targets = s[:, -1:] * np.linspace(0.0, 1.0, num_points)[None]  # [L, N]
-    index = np.clip(np.sum(s[:, None, :] <= targets[:, :, None], axis=-1) - 1, 0, points.shape[1] - 2)  # [L, N]
-    s0 = np.take_along_axis(s, index, axis=1)
-    s1 = np.take_along_axis(s, index + 1, axis=1)
-    frac = np.clip((targets - s0) / np.maximum(s1 - s0, 1e-9), 0.0, 1.0)[..., None]
-    p0 = np.take_along_axis(points, index[..., None], axis=1)
-    p1 = np.take_along_axis(points, index[..., None] + 1, axis=1)
-    return p0 * (1 - frac) + p1 * frac
+    # Samples at or before each target, by one stable sort of samples and targets per row (samples first on ties):
+    # the k-th target lands at position count + k.
+    order = np.argsort(np.concatenate([s, targets], axis=1), axis=1, kind="stable")
+    count = np.nonzero(order >= P)[1].reshape(L, num_points) - np.arange(num_points)
+    index = np.minimum(np.maximum(count - 1, 0), P - 2) + P * np.arange(L)[:, None]  # flat [L, N]
+    s0, s1 = s.reshape(-1).take(index), s.reshape(-1).take(index + 1)
+    frac = np.minimum(np.maximum((targets - s0) / np.maximum(s1 - s0, 1e-9), 0.0), 1.0)[..., None]
+    flat = points.reshape(-1, points.shape[-1])
+    return flat.take(index, axis=0) * (1 - frac) + flat.take(index + 1, axis=0) * frac

@@ -121,12 +121,14 @@ class Section:
         """World position [..., 2] and heading [...] at stations along the reference, shifted laterally by offset."""
         station = np.asarray(station, np.float64)
         position = station / self.spacing
-        i0 = np.clip(np.floor(position).astype(np.int64), 0, len(self.points) - 2)
-        frac = (position - i0)[..., None]
-        xy = self.points[i0] * (1 - frac) + self.points[i0 + 1] * frac
-        heading = self.heading[i0] * (1 - frac[..., 0]) + self.heading[i0 + 1] * frac[..., 0]
-        normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
-        return xy + np.asarray(offset)[..., None] * normal, heading
+        i0 = np.minimum(np.maximum(np.floor(position).astype(np.int64), 0), len(self.points) - 2)
+        frac = position - i0
+        xy = self.points.take(i0, axis=0) * (1 - frac[..., None]) + self.points.take(i0 + 1, axis=0) * frac[..., None]
+        heading = self.heading.take(i0) * (1 - frac) + self.heading.take(i0 + 1) * frac
+        offset = np.asarray(offset)
+        out = np.empty(np.broadcast_shapes(xy.shape, offset.shape + (2,)))
+        out[..., 0], out[..., 1] = xy[..., 0] + offset * -np.sin(heading), xy[..., 1] + offset * np.cos(heading)
+        return out, heading
 
     def limit_at(self, station):
         """Speed limit (m/s) and whether the map publishes it, at stations."""
@@ -243,7 +245,7 @@ def section_from_polyline(points: np.ndarray, **fields) -> Section:
     """
     points = geometry.resample_polyline_by_spacing(points, SECTION_SPACING)
     step = np.diff(points, axis=0)
-    segment = np.unwrap(np.arctan2(step[:, 1], step[:, 0]))
+    segment = geometry.unwrap(np.arctan2(step[:, 1], step[:, 0]))
     heading = np.concatenate([segment[:1], 0.5 * (segment[:-1] + segment[1:]), segment[-1:]])
     spacing = float(np.hypot(*step[0]))
     curvature = np.zeros_like(heading)
@@ -289,7 +291,8 @@ def segment_breaks(rng: np.random.Generator, length: float, must_cut=(), mean_le
             break
         cuts.append(s)
     cuts += [c for c in must_cut if 0.0 < c < length]
-    cuts = np.unique(np.round(np.asarray(cuts), 3))
+    cuts = np.sort(np.round(np.asarray(cuts), 3))
+    cuts = cuts[np.concatenate([[True], cuts[1:] != cuts[:-1]])]  # np.unique, without its overhead
     # Drop slivers next to forced cuts (a 1 m lane segment carries no information).
     keep = np.concatenate([[True], np.diff(cuts) > 4.0])
     keep[-1] = True

@@ -153,28 +153,33 @@ class SceneGeometry:
             self.slot_offset[i, :n], self.slot_width[i, :n] = s.slot_offset, s.slot_width
             self.slot_start[i, :n], self.slot_end[i, :n] = s.slot_start, s.slot_end
 
-    def _interpolate(self, values, section, station):
-        position = station / self.spacing[section]
-        i0 = np.clip(np.floor(position).astype(np.int64), 0, self.count[section] - 2)
-        frac = position - i0
-        index = self.base[section] + i0
+    def _locate(self, section, station):
+        """(flat point index of the sample at or before each station, fraction of the way to the next one)."""
+        position = station / self.spacing.take(section)
+        i0 = np.minimum(np.maximum(np.floor(position).astype(np.int64), 0), self.count.take(section) - 2)
+        return self.base.take(section) + i0, position - i0
+
+    @staticmethod
+    def _interpolate(values, index, frac):
         if values.ndim == 2:
             frac = frac[..., None]
-        return values[index] * (1 - frac) + values[index + 1] * frac
+        return values.take(index, axis=0) * (1 - frac) + values.take(index + 1, axis=0) * frac
 
     def pose(self, section, station, offset=0.0):
         """(xy [..., 2], unwrapped heading [...], curvature [...]) at stations, shifted laterally by ``offset``."""
-        heading = self._interpolate(self.heading, section, station)
-        xy = self._interpolate(self.points, section, station)
+        index, frac = self._locate(section, station)
+        heading = self._interpolate(self.heading, index, frac)
+        xy = self._interpolate(self.points, index, frac)
         normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
-        return xy + np.asarray(offset)[..., None] * normal, heading, self._interpolate(self.curvature, section, station)
+        return xy + np.asarray(offset)[..., None] * normal, heading, self._interpolate(self.curvature, index, frac)
 
     def curvature_at(self, section, station):
-        return self._interpolate(self.curvature, section, station)
+        return self._interpolate(self.curvature, *self._locate(section, station))
 
     def limit_at(self, section, station):
-        after = (np.asarray(station) >= self.limit_change[section]).astype(np.int64)
-        return self.limit[section, after], self.limit_known[section, after]
+        after = (np.asarray(station) >= self.limit_change.take(section)).astype(np.int64)
+        flat = np.asarray(section) * 2 + after
+        return self.limit.reshape(-1).take(flat), self.limit_known.reshape(-1).take(flat)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -483,12 +488,15 @@ def _conflicting_connectors(geom: SceneGeometry) -> np.ndarray:
         return conflict
     samples = [geometry.resample_polyline_by_spacing(sections[i].points, 1.5) for i in connectors]
     for a, ia in enumerate(connectors):
-        for b in range(a + 1, len(connectors)):
-            ib = connectors[b]
-            if sections[ia].arm == sections[ib].arm:
-                continue
-            d = np.linalg.norm(samples[a][:, None] - samples[b][None], axis=-1).min()
-            conflict[ia, ib] = conflict[ib, ia] = d < 3.0
+        # Every later connector from another approach at once: closest sample distance per connector.
+        others = [b for b in range(a + 1, len(connectors)) if sections[connectors[b]].arm != sections[ia].arm]
+        if not others:
+            continue
+        points = np.concatenate([samples[b] for b in others])
+        starts = np.cumsum([0] + [len(samples[b]) for b in others[:-1]])
+        d = np.minimum.reduceat(np.linalg.norm(samples[a][:, None] - points[None], axis=-1).min(axis=0), starts)
+        ib = np.array([connectors[b] for b in others])
+        conflict[ia, ib] = conflict[ib, ia] = d < 3.0
     return conflict
 
 
@@ -518,12 +526,15 @@ def _crosswalk_intervals(geom: SceneGeometry) -> dict:
         stations = np.arange(len(sec.points)) * sec.spacing
         centres, _ = sec.pose(stations[None, :], sec.slot_offset[:, None])  # [slots, Q, 2]
         for c in near:
-            in_box = np.all((centres >= boxes[c, 0]) & (centres <= boxes[c, 1]), axis=-1)
-            for slot in np.flatnonzero(in_box.any(axis=1)):
-                candidates = np.flatnonzero(in_box[slot])
-                inside = candidates[geometry.point_in_polygon(centres[slot, candidates], network.crosswalks[c])]
-                if len(inside):
-                    intervals[(i, int(slot), int(c))] = (stations[inside[0]], stations[inside[-1]])
+            # Candidates: centre points within the polygon's bounding box (no point outside it is inside).
+            polygon = network.crosswalks[c]
+            in_box = np.all((centres >= polygon.min(0)) & (centres <= polygon.max(0)), axis=-1)
+            slots, samples = np.nonzero(in_box)  # every slot's candidates at once, in (slot, station) order
+            inside = geometry.point_in_polygon(centres[slots, samples], network.crosswalks[c])
+            slots, samples = slots[inside], samples[inside]
+            for slot in np.unique(slots):
+                here = samples[slots == slot]
+                intervals[(i, int(slot), int(c))] = (stations[here[0]], stations[here[-1]])
     return intervals
 
 
@@ -626,14 +637,18 @@ def _desired_speed_profiles(pop: Population, geom: SceneGeometry, packed: dict, 
     n = len(pop.routes)
     p = np.arange(num_samples) * CAP_SPACING
     starts = packed["path_start"][b, :n]  # [n, K+1]
-    k = np.clip(np.sum(p[None, :, None] >= starts[:, None, 1:ROUTE_STEPS], axis=-1), 0, ROUTE_STEPS - 1)
-    section = np.take_along_axis(packed["route_sec"][b, :n], k, axis=1)
-    station = p[None] - np.take_along_axis(starts, k, axis=1) + np.take_along_axis(packed["route_entry"][b, :n], k, 1)
-    station = np.clip(station, 0.0, geom.length[section])
-    slot = np.take_along_axis(packed["route_slot"][b, :n], k, axis=1)
-    offset = geom.slot_offset[section, slot] + pop.bias[:, None]
+    k = (p >= starts[:, 1:2]).astype(np.int64)  # the route step at each sample
+    for step in range(2, ROUTE_STEPS):
+        k += p >= starts[:, step : step + 1]
+    step_index = np.arange(n)[:, None] * ROUTE_STEPS + k  # flat [n, K] index of each sample's route step
+    section = packed["route_sec"][b, :n].reshape(-1).take(step_index)
+    step_start = starts[:, :ROUTE_STEPS].reshape(-1).take(step_index)
+    station = p[None] - step_start + packed["route_entry"][b, :n].reshape(-1).take(step_index)
+    station = np.minimum(np.maximum(station, 0.0), geom.length.take(section))
+    slot = packed["route_slot"][b, :n].reshape(-1).take(step_index)
+    offset = geom.slot_offset.reshape(-1).take(section * geom.slot_offset.shape[1] + slot) + pop.bias[:, None]
     curvature = geom.curvature_at(section, station)
-    stretch = np.clip(1.0 - curvature * offset, 0.5, 1.5)
+    stretch = np.minimum(np.maximum(1.0 - curvature * offset, 0.5), 1.5)
     lane_curvature = np.abs(curvature) / stretch
     limit, _ = geom.limit_at(section, station)
     cap = np.minimum(pop.params["desired_speed_ratio"][:, None] * limit, pop.max_speed[:, None])
@@ -654,21 +669,17 @@ class _Gather:
     """Flat-index gathers over a [B, R] batch of scenes x road users (much cheaper than take_along_axis)."""
 
     def __init__(self, num_scenes: int, num_agents: int):
-        self.agent_row = np.arange(num_scenes * num_agents, dtype=np.int32).reshape(num_scenes, num_agents)
+        self.agent_row = np.arange(num_scenes * num_agents).reshape(num_scenes, num_agents)  # intp, as take wants
         self.scene_row = np.arange(num_scenes)[:, None]
 
     def agent(self, table: np.ndarray, index: np.ndarray) -> np.ndarray:
         """table[b, r, index[b, r]] for a contiguous [B, R, X] table."""
-        return table.reshape(-1)[self.agent_row * table.shape[-1] + index]
+        return table.reshape(-1).take(self.agent_row * table.shape[-1] + index)
 
     def scene(self, table: np.ndarray, index: np.ndarray) -> np.ndarray:
         """table[b, index[b, ...]] for a contiguous [B, Y] table."""
         scene_row = self.scene_row.reshape((-1,) + (1,) * (index.ndim - 1))
-        return table.reshape(-1)[scene_row * table.shape[-1] + index]
-
-    def pairwise(self, table: np.ndarray, index: np.ndarray) -> np.ndarray:
-        """table[b, i, index[b, j]] -> [B, R, R] for a contiguous [B, R, X] table."""
-        return table.reshape(-1)[(self.agent_row * table.shape[-1])[:, :, None] + index.astype(np.int32)[:, None, :]]
+        return table.reshape(-1).take(scene_row * table.shape[-1] + index)
 
     def nearest(self, gaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(index, value) of the row minimum of [B, R, R] gaps."""
@@ -686,9 +697,54 @@ def _connector_occupied(section, station, k, p, dist_stop, active, rear, x, g, s
     previous = g.agent(x["route_sec"], np.maximum(k - 1, 0))
     tail_inside = (k > 0) & (g.scene(section_is_connector, previous) > 0) & (station - rear < 0)
     entering = (dist_stop < 0) & (p[..., None] < x["stop_p"])  # front over the line, reference not yet
-    entering_connector = np.max(np.where(entering, x["stop_conn"], -1), axis=-1)
+    entering_connector = _reduce_last(np.maximum, np.where(entering, x["stop_conn"], -1))
     box = np.where(on_connector, section, np.where(tail_inside, previous, entering_connector))
     return np.where(active, box, -1)
+
+
+def _claims(announce, slot, forced_direction, section, slot_offset, bias, lo, hi, width32, lo_ij, hi_ij, ahead,
+            gap_ij, yield_to, num_slots, g):
+    """(claimant, gap to it, gap to the current yield_to) [B, R]: the nearest driver ahead claiming one's lane.
+
+    A claimant (``announce``) occupies the span up to the lane it claims; the search runs over the claimants'
+    columns of the pairwise arrays only (there are few). With no claimant the claimant is 0 at an infinite gap (as
+    an argmin over all-infinite gaps gives); the yield gap is infinite unless ``yield_to`` still claims.
+    """
+    B, R = announce.shape
+    cb, cj = np.nonzero(announce)  # claimants in (scene, row) order
+    if not len(cb):
+        return np.zeros((B, R), np.int64), np.full((B, R), np.inf), np.full((B, R), np.inf)
+    target = np.minimum(np.maximum(slot[cb, cj] + forced_direction[cb, cj], 0), num_slots - 1)
+    claim_d = (slot_offset[cb, section[cb, cj] * num_slots + target] + bias[cb, cj]).astype(np.float32)
+    claim_lo = np.minimum(lo[cb, cj], claim_d - width32[cb, cj])[:, None]
+    claim_hi = np.maximum(hi[cb, cj], claim_d + width32[cb, cj])[:, None]
+    claims = (claim_lo < hi_ij[cb, :, cj]) & (claim_hi > lo_ij[cb, :, cj]) & ahead[cb, :, cj]
+    claims &= np.arange(R) != cj[:, None]
+    gaps = np.where(claims, gap_ij[cb, :, cj], np.inf)  # [claimants, R followers]
+    # Per scene, its claimants in layers (ascending row, so the first minimum is the lowest row, as in argmin).
+    rank = np.arange(len(cb)) - np.searchsorted(cb, cb)
+    layers = np.full((rank.max() + 1, B, R), np.inf, np.float32)
+    layers[rank, cb] = gaps
+    claimant_row = np.full((rank.max() + 1, B), -1)
+    claimant_row[rank, cb] = cj
+    claim_gap, claimant = layers[0], claimant_row[0][:, None].repeat(R, axis=1)
+    yield_gap = np.where(claimant_row[0][:, None] == yield_to, layers[0], np.inf)
+    for layer, rows in zip(layers[1:], claimant_row[1:]):
+        nearer = layer < claim_gap
+        claim_gap, claimant = np.where(nearer, layer, claim_gap), np.where(nearer, rows[:, None], claimant)
+        yield_gap = np.where(rows[:, None] == yield_to, layer, yield_gap)
+    claim_gap = claim_gap.astype(np.float64)
+    claimant = np.where(np.isfinite(claim_gap), claimant, 0)
+    yield_gap = yield_gap.astype(np.float64)
+    return claimant, claim_gap, yield_gap
+
+
+def _reduce_last(op, values: np.ndarray) -> np.ndarray:
+    """op.reduce(values, axis=-1) for a short last axis, e.g. np.minimum (numpy's reduction over one is slow)."""
+    out = values[..., 0]
+    for n in range(1, values.shape[-1]):
+        out = op(out, values[..., n])
+    return out
 
 
 def _idm_terms(v, v_lead, gap, s0, headway, sqrt_ab):
@@ -720,9 +776,8 @@ def simulate(packed: dict, num_steps: int) -> dict:
     front, rear = x["front"], x["rear"]
     # Pairwise [B, R, R] quantities are float32 (half the memory traffic; centimetre-exact at 1 km).
     f32 = np.float32
-    front_i, rear_j = front[:, :, None].astype(f32), rear[:, None, :].astype(f32)
-    front32 = front.astype(f32)
-    front_j, rear_i = front[:, None, :].astype(f32), rear[:, :, None].astype(f32)
+    rear_j = rear[:, None, :].astype(f32)
+    front32, rear32 = front.astype(f32), rear.astype(f32)
     lateral_margin = f32(LATERAL_MARGIN)
     sqrt_ab = np.sqrt(x["max_accel"] * x["comfortable_decel"])
     is_cyclist = x["kind"] == AgentType.BICYCLE
@@ -733,8 +788,16 @@ def simulate(packed: dict, num_steps: int) -> dict:
     route_tables = {name: np.ascontiguousarray(x[name]) for name in ("route_slot", "route_sec", "path_start",
                                                                      "route_entry", "route_exit", "route_exit_slot")}
     path_bounds = x["path_start"][..., 1:ROUTE_STEPS]
-    # One gather serves both per-section tables of the leader search.
-    section_tables = (x["offset_table"] + 1j * x["planned_d"]).astype(np.complex64)
+    # Per (road user i, section s): the offset of s's stations on i's route (NaN: s not on it), and the lateral span
+    # i would occupy on s at its planned offset (lo, hi) -- except on i's own section, where the leader search
+    # overwrites that entry with i's current span for the step. One row gather [B, R, R, 3] then serves both.
+    offset32 = x["offset_table"].astype(f32)
+    planned32 = x["planned_d"].astype(f32)
+    hw_i = half_width.astype(f32)[:, :, None] + lateral_margin
+    section_spans = np.stack([offset32, planned32 - hw_i, planned32 + hw_i], axis=-1).reshape(-1, 3)
+    span_values = section_spans.reshape(-1)  # flat view: entry e's lo at 3 e + 1, hi at 3 e + 2
+    planned_lo, planned_hi = span_values[1::3].copy(), span_values[2::3].copy()
+    pair_rows = (g.agent_row * NS)[:, :, None]
     wander = x["wander"]
     lights = x["lights"]
     stop_light_rows = x["stop_light"] * lights.shape[-1]
@@ -744,6 +807,16 @@ def simulate(packed: dict, num_steps: int) -> dict:
     for t in range(lights.shape[-1] - 2, -1, -1):
         time_to_red[..., t] = np.where(lights[..., t] == Light.RED, 0.0, time_to_red[..., t + 1] + DT)
     conflict_base = x["stop_conn"] * NS
+    # Stop lines exist only in intersection scenes: their logic runs on those scenes' rows alone (``_l`` arrays).
+    light_scenes = np.flatnonzero(np.isfinite(x["stop_p"]).any(axis=(1, 2)))
+    g_l = _Gather(len(light_scenes), R)
+    x_l = {name: x[name][light_scenes] for name in ("stop_p", "stop_conn", "route_sec", "yellow_stop_decel")}
+    lights_l, time_to_red_l = (
+        table[light_scenes].reshape(len(light_scenes), lights[0].size) for table in (lights, time_to_red)
+    )
+    stop_light_rows_l, conflict_base_l = stop_light_rows[light_scenes], conflict_base[light_scenes]
+    flat_conflict_l, section_is_connector_l = flat_conflict[light_scenes], section_is_connector[light_scenes]
+    front_l, rear_l = front[light_scenes], rear[light_scenes]
 
     active = x["exists"] & (x["spawn_step"] == 0)
     ever_active = active.copy()
@@ -756,7 +829,7 @@ def simulate(packed: dict, num_steps: int) -> dict:
     lc_active = np.zeros((B, R), bool)
     lc_from, lc_to, lc_s0, lc_len = np.zeros((B, R)), np.zeros((B, R)), np.zeros((B, R)), np.ones((B, R))
     lc_slot = slot.copy()
-    yellow_choice = np.zeros((B, R, STOP_LINES), np.int8)  # 0 undecided, 1 stop, 2 go
+    yellow_choice = np.zeros((len(light_scenes), R, STOP_LINES), np.int8)  # 0 undecided, 1 stop, 2 go
     yield_to = np.full((B, R), -1)  # the lane claimant a driver is letting in, -1 for none
     leader, lead_gap = np.zeros((B, R), np.int64), np.full((B, R), np.inf)
 
@@ -778,7 +851,9 @@ def simulate(packed: dict, num_steps: int) -> dict:
                for name in names}
     for t in range(num_steps):
         # Where each road user is: route step, section, station, lane and lateral offset.
-        k = np.sum(p[..., None] >= path_bounds, axis=-1)
+        k = (p >= path_bounds[..., 0]).astype(np.int64)
+        for bound in range(1, ROUTE_STEPS - 1):
+            k += p >= path_bounds[..., bound]
         entered = k > k_prev
         k_prev = k
         slot = np.where(entered, g.agent(route_tables["route_slot"], k), slot)
@@ -799,10 +874,6 @@ def simulate(packed: dict, num_steps: int) -> dict:
         for name, value in zip(names, (p, v, d, dd, k, slot, active, ped_p, ped_v, ped_active)):
             records[name][t] = value
 
-        # Lateral half-extent of each box: a vehicle yawed by a lane change reaches further sideways.
-        yaw = np.arctan(dd)
-        half_extent = half_width * np.cos(yaw) + reach * np.abs(np.sin(yaw))
-
         # Mandatory lane changes: the lane ends, or the route needs another lane before the section ends.
         current_end = g.scene(slot_end, slot_index)
         lane_ends = current_end < exit_station - 0.5
@@ -816,11 +887,10 @@ def simulate(packed: dict, num_steps: int) -> dict:
         forced_direction = np.where(wrong_slot, np.sign(exit_slot - slot), np.where(lane_ends, end_direction, 0))
         # A driver near the end of its lane claims the next lane (zipper merge): see the courtesy term below.
         announce = active & ~lc_active & (forced_direction != 0) & (deadline - station < ANNOUNCE_DISTANCE)
-        target_d = np.where(lc_active, lc_to, d)
 
         def gap_to(other):
             """Gap from each road user to road user ``other`` if it is ahead on its route (else inf)."""
-            on_route = g.scene(station, other) + g.agent(section_tables, g.scene(section, other)).real
+            on_route = g.scene(station, other) + g.agent(offset32, g.scene(section, other))
             gap = on_route - p - front - g.scene(rear, other)
             return np.where(g.scene(active, other) & (on_route > p) & np.isfinite(gap), gap, np.inf)
 
@@ -830,19 +900,30 @@ def simulate(packed: dict, num_steps: int) -> dict:
         # The full pairwise search runs at 5 Hz (even steps, where lane-change decisions and arrivals are made);
         # in between, each driver re-measures the gap to the leader it found (a 0.1 s reaction time to new ones).
         full_search = t % 2 == 0
-        station32, p32 = station.astype(f32), p.astype(f32)
         if full_search:
-            tables_ij = g.pairwise(section_tables, section)  # one gather: offset (real) and planned offset (imag)
-            offset_ij, planned_ij = tables_ij.real, tables_ij.imag
-            p_ij = station32[:, None, :] + offset_ij  # j's position in i's route coordinate (NaN: not on i's route)
-            same_section = section[:, :, None] == section[:, None, :]
+            station32, p32 = station.astype(f32), p.astype(f32)
+            # Lateral half-extent of each box: a vehicle yawed by a lane change reaches further sideways (dd = 0,
+            # no yaw, for everyone else).
+            half_extent = half_width.copy()
+            changing = np.flatnonzero(lc_active)
+            yaw = np.arctan(dd.reshape(-1)[changing])
+            half_extent.reshape(-1)[changing] = (
+                half_width.reshape(-1)[changing] * np.cos(yaw) + reach.reshape(-1)[changing] * np.abs(np.sin(yaw))
+            )
+            target_d = np.where(lc_active, lc_to, d)
             # The lateral span a road user occupies: its (yawed) box now and its plain box at a lane change's target.
             width32 = half_width.astype(f32)
             lo = np.minimum(d - half_extent, target_d - half_width).astype(f32)
             hi = np.maximum(d + half_extent, target_d + half_width).astype(f32)
-            hw_i = width32[:, :, None] + lateral_margin
-            lo_ij = np.where(same_section, (lo - lateral_margin)[:, :, None], planned_ij - hw_i)
-            hi_ij = np.where(same_section, (hi + lateral_margin)[:, :, None], planned_ij + hw_i)
+            # i's span where j is: i's own span with a margin if they share a section, else i's planned span there.
+            own = (g.agent_row * NS + section).reshape(-1)
+            own_lo, own_hi = 3 * own + 1, 3 * own + 2
+            span_values[own_lo] = (lo - lateral_margin).reshape(-1)
+            span_values[own_hi] = (hi + lateral_margin).reshape(-1)
+            spans_ij = section_spans.take(pair_rows + section[:, None, :], axis=0)
+            span_values[own_lo], span_values[own_hi] = planned_lo[own], planned_hi[own]
+            p_ij = station32[:, None, :] + spans_ij[..., 0]  # j's position in i's route coordinate (NaN: not on it)
+            lo_ij, hi_ij = spans_ij[..., 1], spans_ij[..., 2]
             lo_j, hi_j = lo[:, None, :], hi[:, None, :]
             lateral = (lo_j < hi_ij) & (hi_j > lo_ij) & (active[:, None, :] & not_self)
             p_i = p32[:, :, None]
@@ -857,47 +938,57 @@ def simulate(packed: dict, num_steps: int) -> dict:
         # Pedestrians decide to cross when every approaching vehicle is past the crosswalk or can stop for it.
         at_kerb = ped_active & has_cw & ~committed & (x["ped_cw_entry"] - ped_p < 2.5)
         if at_kerb.any():
-            vehicle_v = v[:, None, :]
-            passed = (p - rear)[:, None, :] > cw_exit_q
-            can_stop = cw_entry_q - (p + front)[:, None, :] > vehicle_v**2 / (2 * CROSSWALK_STOP_DECEL) + 0.8 * vehicle_v + 3.0
-            clear = np.all(~(active[:, None, :] & cw_relevant) | passed | can_stop, axis=2)
-            committed |= at_kerb & clear
+            kb = np.flatnonzero(at_kerb.any(axis=1))
+            vehicle_v = v[kb, None, :]
+            passed = (p[kb] - rear[kb])[:, None, :] > cw_exit_q[kb]
+            stopping = vehicle_v**2 / (2 * CROSSWALK_STOP_DECEL) + 0.8 * vehicle_v + 3.0
+            can_stop = cw_entry_q[kb] - (p[kb] + front[kb])[:, None, :] > stopping
+            clear = np.all(~(active[kb, None, :] & cw_relevant[kb]) | passed | can_stop, axis=2)
+            committed[kb] |= at_kerb[kb] & clear
         on_crosswalk = committed & ped_active & (ped_p < x["ped_cw_exit"])
         occupied = np.any(ped_cw_onehot & on_crosswalk[..., None], axis=1)  # [B, NC]
 
         # Stop lines: red, yellow-and-stopping, or a vehicle from another approach still in a crossing connector.
-        dist_stop = x["stop_p"] - (p + front)[..., None]
-        light = g.scene(lights.reshape(B, -1), stop_light_rows + t)
-        yellow = light == Light.YELLOW
-        # Yellow: stop if that is comfortable for the driver's style; otherwise go, but only while the front
-        # still reaches the line before red at the current speed; a driver who cannot make it stops if it still can.
-        need = v[..., None] ** 2 / (2 * np.maximum(dist_stop, 0.1))
-        remaining = g.scene(time_to_red.reshape(B, -1), stop_light_rows + t)
-        slowing = np.minimum(a, 0.0)[..., None]
-        stop_time = np.where(slowing < 0, v[..., None] / np.maximum(-slowing, 1e-6), np.inf)
-        horizon = np.minimum(remaining, stop_time)  # distance reachable before red at the current deceleration
-        can_clear = dist_stop <= v[..., None] * horizon + 0.5 * slowing * horizon**2 - 0.5
-        can_stop = (need <= DILEMMA_DECEL) & (dist_stop > 0)
-        comfortable = (need <= x["yellow_stop_decel"][..., None]) & (dist_stop > 0)
-        first_choice = np.where(comfortable | (~can_clear & can_stop), 1, 2).astype(np.int8)
-        yellow_choice = np.where(yellow_choice == 0, first_choice, yellow_choice)
-        yellow_choice = np.where((yellow_choice == 2) & ~can_clear & can_stop, 1, yellow_choice)
-        yellow_choice = np.where(yellow, yellow_choice, 0).astype(np.int8)
-        # Only vehicles close to a stop line look for conflicting traffic in the box.
-        blocked = np.zeros(dist_stop.shape, bool)
-        near_b, near_i, near_n = np.nonzero(active[..., None] & (dist_stop < BOX_LOOKAHEAD) & (dist_stop > -0.5))
-        if len(near_b):
-            box = _connector_occupied(section, station, k, p, dist_stop, active, rear, x, g, section_is_connector)
-            rows_b = near_b[:, None]
-            conflict = flat_conflict[rows_b, conflict_base[near_b, near_i, near_n][:, None] + np.maximum(box[near_b], 0)] > 0
-            blocked[near_b, near_i, near_n] = np.any(conflict & (box[near_b] >= 0), axis=-1)
-        must_stop = (light == Light.RED) | (yellow & (yellow_choice == 1)) | blocked
-        must_stop &= (dist_stop > -0.5) & np.isfinite(dist_stop)
-        gap_stop = np.where(must_stop, dist_stop, np.inf).min(-1)
+        gap_stop = np.full((B, R), np.inf)
+        if len(light_scenes):
+            p_l, v_l, a_l, active_l = p[light_scenes], v[light_scenes], a[light_scenes], active[light_scenes]
+            dist_stop = x_l["stop_p"] - (p_l + front_l)[..., None]
+            light = g_l.scene(lights_l, stop_light_rows_l + t)
+            yellow = light == Light.YELLOW
+            # Yellow: stop if that is comfortable for the driver's style; otherwise go, but only while the front
+            # still reaches the line before red at the current speed; a driver who cannot make it stops if it still can.
+            need = v_l[..., None] ** 2 / (2 * np.maximum(dist_stop, 0.1))
+            remaining = g_l.scene(time_to_red_l, stop_light_rows_l + t)
+            slowing = np.minimum(a_l, 0.0)[..., None]
+            stop_time = np.where(slowing < 0, v_l[..., None] / np.maximum(-slowing, 1e-6), np.inf)
+            horizon = np.minimum(remaining, stop_time)  # distance reachable before red at the current deceleration
+            can_clear = dist_stop <= v_l[..., None] * horizon + 0.5 * slowing * horizon**2 - 0.5
+            can_stop = (need <= DILEMMA_DECEL) & (dist_stop > 0)
+            comfortable = (need <= x_l["yellow_stop_decel"][..., None]) & (dist_stop > 0)
+            first_choice = np.where(comfortable | (~can_clear & can_stop), 1, 2).astype(np.int8)
+            yellow_choice = np.where(yellow_choice == 0, first_choice, yellow_choice)
+            yellow_choice = np.where((yellow_choice == 2) & ~can_clear & can_stop, 1, yellow_choice)
+            yellow_choice = np.where(yellow, yellow_choice, 0).astype(np.int8)
+            # Only vehicles close to a stop line look for conflicting traffic in the box.
+            blocked = np.zeros(dist_stop.shape, bool)
+            near_b, near_i, near_n = np.nonzero(active_l[..., None] & (dist_stop < BOX_LOOKAHEAD) & (dist_stop > -0.5))
+            if len(near_b):
+                box = _connector_occupied(section[light_scenes], station[light_scenes], k[light_scenes], p_l, dist_stop,
+                                          active_l, rear_l, x_l, g_l, section_is_connector_l)
+                rows_b = near_b[:, None]
+                columns = conflict_base_l[near_b, near_i, near_n][:, None] + np.maximum(box[near_b], 0)
+                conflict = flat_conflict_l[rows_b, columns] > 0
+                blocked[near_b, near_i, near_n] = np.any(conflict & (box[near_b] >= 0), axis=-1)
+            must_stop = (light == Light.RED) | (yellow & (yellow_choice == 1)) | blocked
+            must_stop &= (dist_stop > -0.5) & np.isfinite(dist_stop)
+            gap_stop_l = np.where(must_stop, dist_stop, np.inf)
+            gap_stop[light_scenes] = _reduce_last(np.minimum, gap_stop_l)
 
-        dist_cw = x["cw_entry"] - (p + front)[..., None]
-        gap_cw = np.where(occupied[:, None, :] & (dist_cw > -0.5), dist_cw, np.inf).min(-1)
-
+        gap_cw = np.full((B, R), np.inf)
+        if occupied.any():
+            ob = np.flatnonzero(occupied.any(axis=1))
+            dist_cw = x["cw_entry"][ob] - (p[ob] + front[ob])[..., None]
+            gap_cw[ob] = np.where(occupied[ob, None, :] & (dist_cw > -0.5), dist_cw, np.inf).min(-1)
 
         # IDM with the driver's lag and jerk limit.
         cap_position = np.clip(p / CAP_SPACING, 0.0, QP - 1.001)
@@ -920,15 +1011,9 @@ def simulate(packed: dict, num_steps: int) -> dict:
             # search), then keeps yielding to that driver until it stops claiming (it has started its lane change,
             # which the leader search then covers).
             if full_search:
-                announce_index = section * NSLOT + np.clip(slot + forced_direction, 0, NSLOT - 1)
-                claim_d = (g.scene(slot_offset, announce_index) + x["bias"]).astype(f32)
-                claim_lo = np.where(announce, np.minimum(lo, claim_d - width32), lo)[:, None, :]
-                claim_hi = np.where(announce, np.maximum(hi, claim_d + width32), hi)[:, None, :]
-                claims = announce[:, None, :] & (claim_lo < hi_ij) & (claim_hi > lo_ij) & ahead & not_self
-                claim_gaps = np.where(claims, gap_ij, np.inf)
-                claimant, claim_gap = g.nearest(claim_gaps)
-                claim_gap = claim_gap.astype(np.float64)
-                yield_gap = g.agent(claim_gaps, np.maximum(yield_to, 0)).astype(np.float64)
+                claimant, claim_gap, yield_gap = _claims(announce, slot, forced_direction, section, slot_offset,
+                                                         x["bias"], lo, hi, width32, lo_ij, hi_ij, ahead, gap_ij,
+                                                         yield_to, NSLOT, g)
             else:
                 claimant, claim_gap = np.maximum(yield_to, 0), np.full(yield_to.shape, np.inf)  # no new yields
                 yield_gap = np.where(g.scene(announce, np.maximum(yield_to, 0)), gap_to(np.maximum(yield_to, 0)), np.inf)
@@ -955,72 +1040,83 @@ def simulate(packed: dict, num_steps: int) -> dict:
 
         # Lane changes: mandatory, scripted intent, or overtaking; directions alternate by step so two vehicles
         # never start into the same gap from both sides at once.
-        want = forced_direction
-        desired_lane = (x["desire_slot"] >= 0) & (t >= x["desire_step"]) & (k == 0) & (slot != x["desire_slot"])
-        want = np.where((want == 0) & desired_lane, np.sign(x["desire_slot"] - slot), want)
-        # Overtake only in moving traffic and where the route does not need this lane (not in a turn queue).
-        overtaking = (want == 0) & (lead_gap < 40.0) & (lead_v < desired - x["overtake_speed_gain"]) & (slot > 0)
-        overtaking &= (v > MIN_OVERTAKE_SPEED) & (lead_v > MIN_OVERTAKE_SPEED / 2) & (exit_slot < 0)
-        want = np.where(overtaking, -1, want)
-        # Decisions at 5 Hz, leftward and rightward on alternate decision steps.
-        want = np.where(want < 0, want * (t % 4 == 0), want * (t % 4 == 2))
-        target = slot + want
-        target_index = section * NSLOT + np.clip(target, 0, NSLOT - 1)
-        lc_length = np.clip(v * x["lane_change_time"], MIN_LANE_CHANGE_LENGTH, 80.0)
-        # A forced change may be short (sharp at low speed) and end a few metres past the lane's end.
-        room = deadline - station + np.where(lane_ends, 5.0, -4.0)
-        forced_length = np.clip(np.minimum(lc_length, room), min_forced_length, 80.0)
-        lc_length = np.where(np.isfinite(deadline), forced_length, lc_length)
-        feasible = active & ~lc_active & (want != 0) & (v > 1.0) & ~is_cyclist
-        if feasible.any():
-            num_slots = g.scene(x["num_slots"], section)
-            feasible &= (
-                (g.scene(section_is_road, section) > 0)
-                & (target >= 0) & (target < num_slots)
-            & (lc_length >= MIN_LANE_CHANGE_TIME * v)
-                & ((v > MIN_OVERTAKE_SPEED) | wrong_slot | lane_ends)
-                & (g.scene(slot_start, target_index) <= station)
-                & (g.scene(slot_end, target_index) >= station + lc_length)
-                & (station + lc_length < exit_station - 3.0)
-            )
-        if feasible.any():
-            d_target = g.scene(slot_offset, target_index) + x["bias"]
-            t_d = d_target.astype(f32)[:, :, None]
-            in_target = same_section & active[:, None, :] & not_self & (hi_j > t_d - hw_i) & (lo_j < t_d + hw_i)
-            in_target &= feasible[:, :, None]
-            ds = station32[:, None, :] - station32[:, :, None]
-            ahead_gap = np.where(in_target & (ds > 0), ds - front_i - rear_j, np.inf)
-            behind_gap = np.where(in_target & (ds <= 0), -ds - rear_i - front_j, np.inf)
-            new_leader, new_lead_gap = g.nearest(ahead_gap)
-            new_follower, new_follow_gap = g.nearest(behind_gap)
-            new_lead_gap, new_follow_gap = new_lead_gap.astype(np.float64), new_follow_gap.astype(np.float64)
-            new_lead_v, follower_v = g.scene(v, new_leader), g.scene(v, new_follower)
-            # MOBIL's safety criterion: neither the changer (behind its new leader) nor its new follower would
-            # have to brake harder than a share of its comfortable deceleration. A forced change may ask more of
-            # the follower (most when the lane is about to end), never more than comfortable of the changer.
-            forced = wrong_slot | lane_ends
-            share = np.where(forced, np.where(deadline - station < 40.0, 1.5, 1.0), 0.5)
-            self_share = np.where(forced, 1.0, 0.5)
-            self_accel = x["max_accel"] * (
-                1.0 - (v / desired) ** 4 - _idm_terms(v, new_lead_v, new_lead_gap, x["min_gap"], x["time_headway"], sqrt_ab)
-            )
-            follower = {name: g.scene(x[name], new_follower) for name in ("max_accel", "min_gap", "time_headway")}
-            follower_decel = g.scene(x["comfortable_decel"], new_follower)
-            follower_free = 1.0 - (follower_v / g.scene(desired, new_follower)) ** 4
-            follower_accel = follower["max_accel"] * (
-                follower_free - _idm_terms(follower_v, v, new_follow_gap, follower["min_gap"], follower["time_headway"],
-                                           np.sqrt(follower["max_accel"] * follower_decel))
-            )
-            safe = (self_accel > -self_share * x["comfortable_decel"]) & (new_lead_gap > 1.0)
-            safe &= (follower_accel > -share * follower_decel) & (new_follow_gap > 1.0)
-            worthwhile = ~overtaking | (new_lead_gap > lead_gap + 15.0) | (new_lead_v > lead_v + 2.0)
-            start = feasible & safe & worthwhile
-            lc_active |= start
-            lc_from = np.where(start, d, lc_from)
-            lc_to = np.where(start, d_target, lc_to)
-            lc_s0 = np.where(start, station, lc_s0)
-            lc_len = np.where(start, lc_length, lc_len)
-            lc_slot = np.where(start, target, lc_slot)
+        # (Only on full-search steps: between them no direction is allowed, so nobody starts a change.)
+        if full_search:
+            want = forced_direction
+            desired_lane = (x["desire_slot"] >= 0) & (t >= x["desire_step"]) & (k == 0) & (slot != x["desire_slot"])
+            want = np.where((want == 0) & desired_lane, np.sign(x["desire_slot"] - slot), want)
+            # Overtake only in moving traffic and where the route does not need this lane (not in a turn queue).
+            overtaking = (want == 0) & (lead_gap < 40.0) & (lead_v < desired - x["overtake_speed_gain"]) & (slot > 0)
+            overtaking &= (v > MIN_OVERTAKE_SPEED) & (lead_v > MIN_OVERTAKE_SPEED / 2) & (exit_slot < 0)
+            want = np.where(overtaking, -1, want)
+            # Decisions at 5 Hz, leftward and rightward on alternate decision steps.
+            want = np.where(want < 0, want * (t % 4 == 0), want * (t % 4 == 2))
+            target = slot + want
+            target_index = section * NSLOT + np.clip(target, 0, NSLOT - 1)
+            lc_length = np.clip(v * x["lane_change_time"], MIN_LANE_CHANGE_LENGTH, 80.0)
+            # A forced change may be short (sharp at low speed) and end a few metres past the lane's end.
+            room = deadline - station + np.where(lane_ends, 5.0, -4.0)
+            forced_length = np.clip(np.minimum(lc_length, room), min_forced_length, 80.0)
+            lc_length = np.where(np.isfinite(deadline), forced_length, lc_length)
+            feasible = active & ~lc_active & (want != 0) & (v > 1.0) & ~is_cyclist
+            if feasible.any():
+                num_slots = g.scene(x["num_slots"], section)
+                feasible &= (
+                    (g.scene(section_is_road, section) > 0)
+                    & (target >= 0) & (target < num_slots)
+                & (lc_length >= MIN_LANE_CHANGE_TIME * v)
+                    & ((v > MIN_OVERTAKE_SPEED) | wrong_slot | lane_ends)
+                    & (g.scene(slot_start, target_index) <= station)
+                    & (g.scene(slot_end, target_index) >= station + lc_length)
+                    & (station + lc_length < exit_station - 3.0)
+                )
+            if feasible.any():
+                d_target = g.scene(slot_offset, target_index) + x["bias"]
+                # The new leader and follower in the target lane, searched only in the rows that may start a change
+                # (the others keep leader 0 at an infinite gap and are masked out by ``feasible`` below).
+                fb, fi = np.nonzero(feasible)
+                t_d = d_target[fb, fi].astype(f32)[:, None]
+                hw_f = (width32[fb, fi] + lateral_margin)[:, None]
+                same_section = section[fb] == section[fb, fi][:, None]
+                in_target = same_section & active[fb] & not_self[0, fi] & (hi[fb] > t_d - hw_f) & (lo[fb] < t_d + hw_f)
+                ds = station32[fb] - station32[fb, fi][:, None]
+                ahead_gap = np.where(in_target & (ds > 0), ds - front32[fb, fi][:, None] - rear32[fb], np.inf)
+                behind_gap = np.where(in_target & (ds <= 0), -ds - rear32[fb, fi][:, None] - front32[fb], np.inf)
+                new_leader, new_follower = np.zeros((B, R), np.int64), np.zeros((B, R), np.int64)
+                new_lead_gap, new_follow_gap = np.full((B, R), np.inf), np.full((B, R), np.inf)
+                new_leader[fb, fi] = np.argmin(ahead_gap, axis=1)
+                new_lead_gap[fb, fi] = np.min(ahead_gap, axis=1)
+                new_follower[fb, fi] = np.argmin(behind_gap, axis=1)
+                new_follow_gap[fb, fi] = np.min(behind_gap, axis=1)
+                new_lead_v, follower_v = g.scene(v, new_leader), g.scene(v, new_follower)
+                # MOBIL's safety criterion: neither the changer (behind its new leader) nor its new follower would
+                # have to brake harder than a share of its comfortable deceleration. A forced change may ask more of
+                # the follower (most when the lane is about to end), never more than comfortable of the changer.
+                forced = wrong_slot | lane_ends
+                share = np.where(forced, np.where(deadline - station < 40.0, 1.5, 1.0), 0.5)
+                self_share = np.where(forced, 1.0, 0.5)
+                self_accel = x["max_accel"] * (
+                    1.0 - (v / desired) ** 4
+                    - _idm_terms(v, new_lead_v, new_lead_gap, x["min_gap"], x["time_headway"], sqrt_ab)
+                )
+                follower = {name: g.scene(x[name], new_follower) for name in ("max_accel", "min_gap", "time_headway")}
+                follower_decel = g.scene(x["comfortable_decel"], new_follower)
+                follower_free = 1.0 - (follower_v / g.scene(desired, new_follower)) ** 4
+                follower_accel = follower["max_accel"] * (
+                    follower_free
+                    - _idm_terms(follower_v, v, new_follow_gap, follower["min_gap"], follower["time_headway"],
+                                 np.sqrt(follower["max_accel"] * follower_decel))
+                )
+                safe = (self_accel > -self_share * x["comfortable_decel"]) & (new_lead_gap > 1.0)
+                safe &= (follower_accel > -share * follower_decel) & (new_follow_gap > 1.0)
+                worthwhile = ~overtaking | (new_lead_gap > lead_gap + 15.0) | (new_lead_v > lead_v + 2.0)
+                start = feasible & safe & worthwhile
+                lc_active |= start
+                lc_from = np.where(start, d, lc_from)
+                lc_to = np.where(start, d_target, lc_to)
+                lc_s0 = np.where(start, station, lc_s0)
+                lc_len = np.where(start, lc_length, lc_len)
+                lc_slot = np.where(start, target, lc_slot)
 
         # Pedestrians: walk, waiting at the kerb until they have committed to cross.
         kerb_gap = np.where(has_cw & ~committed, x["ped_cw_entry"] - ped_p - 0.35, np.inf)
@@ -1043,8 +1139,9 @@ def simulate(packed: dict, num_steps: int) -> dict:
         arriving = x["exists"] & ~active & ~done & (x["spawn_step"] <= t + 1) & queue_ok & full_search
         if arriving.any():
             # Like the leader search, but a road user level with the entry also blocks it (no tie-break).
-            _, entry_gap = g.nearest(np.where(lateral & (p_ij >= p_i), gap_ij, np.inf))
-            arriving &= entry_gap > 8.0 + 1.5 * x["speed0"]
+            ab, ai = np.nonzero(arriving)
+            entry_gap = np.where(lateral[ab, ai] & (p_ij[ab, ai] >= p_i[ab, ai]), gap_ij[ab, ai], np.inf).min(axis=1)
+            arriving[ab, ai] = entry_gap > 8.0 + 1.5 * x["speed0"][ab, ai]
         if arriving.any():
             active |= arriving
             ever_active |= arriving
