@@ -11,7 +11,6 @@ rules are documented in :mod:`mdiff_jax.data.scenarionet`.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from absl import app, flags, logging
 
 from mdiff_jax.config import data_config
 from mdiff_jax.data import scenarionet
+from mdiff_jax.training.run_dir import load_config_file
 
 _SRC = flags.DEFINE_list("src", None, "ScenarioNet .pkl files or directories of them (comma-separated)")
 _OUT = flags.DEFINE_string("out", None, "output directory for the npz scenes")
@@ -39,10 +39,7 @@ _COMPRESS = flags.DEFINE_bool("compress", True, "deflate the npz members")
 def _data_config():
     if _CONFIG.value is None:
         return data_config()
-    spec = importlib.util.spec_from_file_location("convert_config", _CONFIG.value)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config().data
+    return load_config_file(_CONFIG.value).data
 
 
 def main(argv):

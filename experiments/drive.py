@@ -29,6 +29,7 @@ from mdiff_jax.intent import script
 from mdiff_jax.intent.decision import BACKENDS
 from mdiff_jax.model import network
 from mdiff_jax.sim import rollout, tracker
+from mdiff_jax.training.run_dir import load_model
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "model run directory (config.json + checkpoints/)")
 _RANDOM_INIT = flags.DEFINE_string("random_init_config", None, "config file: plan with random parameters instead")
@@ -50,7 +51,7 @@ def main(argv):
         raise app.UsageError("--scenario=FILE.npz is required")
     try:
         utterances = [script.parse_say(spec) for spec in _SAY.value]
-        config, params = drive.load_model(_WORKDIR.value, _RANDOM_INIT.value)
+        config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value)
         scn = drive.load_scenario(_SCENARIO.value)
         strategies = network.strategy_names(config)
         conversation = script.Conversation(_BACKEND.value, strategies)

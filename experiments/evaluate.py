@@ -20,7 +20,7 @@ from absl import app, flags, logging
 
 from mdiff_jax.eval import closed_loop
 from mdiff_jax.sim import rollout, scenario
-from mdiff_jax.training.run_dir import load_params
+from mdiff_jax.training.run_dir import load_model
 
 _MODE = flags.DEFINE_enum("mode", "closed_loop", ["closed_loop", "open_loop"],
                           "closed_loop: nuPlan-style score (Table 2); open_loop: motion statistics (Table 1)")
@@ -38,26 +38,6 @@ _BASELINES = flags.DEFINE_bool("baselines", True, "also score log replay and con
 _SEED = flags.DEFINE_integer("seed", 0, "planner noise seed")
 
 COLUMNS = ("score", "no_collision", "drivable", "direction", "progress", "ttc", "speed_limit", "comfort", "mean_speed")
-
-
-def load_model(workdir):
-    """(config, EMA params) of a run directory (``mdiff_jax.training.run_dir`` layout)."""
-    config, params = load_params(workdir)
-    logging.info("loaded %s", workdir)
-    return config, params
-
-
-def random_model(config_path):
-    """(config, freshly initialised params) from a config file (``get_config()``)."""
-    import importlib.util
-
-    from mdiff_jax.model import network
-
-    spec = importlib.util.spec_from_file_location("eval_config", config_path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    config = module.get_config()
-    return config, network.init_params(config, jax.random.key(0))
 
 
 def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive=False, num_steps=rollout.NUM_STEPS,
@@ -102,7 +82,7 @@ def closed_loop_main():
         raise app.UsageError("give exactly one of --workdir and --random_init_config")
     if not _DATA.value or not _OUT.value:
         raise app.UsageError("--data and --out are required")
-    config, params = load_model(_WORKDIR.value) if _WORKDIR.value else random_model(_RANDOM_INIT.value)
+    config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value)
     raw, paths = scenario.load_dir(_DATA.value, _NUM.value)
     scenarios = [scenario.from_scene(s) for s in raw]
     available = min(s["ego_state"].shape[0] - int(s["current_index"]) - 1 for s in scenarios)
@@ -147,7 +127,7 @@ def open_loop_main():
         raise app.UsageError("give exactly one of --workdir and --random_init_config")
     if not _DATA.value or not _OUT.value:
         raise app.UsageError("--data and --out are required")
-    config, params = load_model(_WORKDIR.value) if _WORKDIR.value else random_model(_RANDOM_INIT.value)
+    config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value)
     dataset = SceneDataset(_DATA.value, config.data)
     result = open_loop.evaluate_open_loop(config, params, dataset, num=_NUM.value, batch_size=_BATCH.value,
                                           seed=_SEED.value)

@@ -14,13 +14,13 @@ every head different; ``--heads=base,aggressive`` sets the heads of such a model
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import time
-from pathlib import Path
 
 import jax
 from absl import app, flags, logging
+
+from mdiff_jax.training.run_dir import load_model
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "pre-training / GRPO workdir (config.json + checkpoints/)")
 _RANDOM_INIT = flags.DEFINE_string("random_init_config", None, "config file: plan with random parameters instead")
@@ -34,27 +34,6 @@ _REPLAN = flags.DEFINE_integer("replan_steps", 5, "replan every this many 0.1 s 
 _BASELINE = flags.DEFINE_bool("baseline", False, "also drive the constant-velocity baseline (straight ahead at the "
                                "current speed, no model) and print its line")
 _OUT = flags.DEFINE_string("out", None, "also append the JSON lines to this file")
-
-
-def load_model(workdir: str | None, random_init_config: str | None, heads=None):
-    """(config, params) from a run directory (EMA params) or random ones for a config file."""
-    from mdiff_jax.model import network
-
-    if workdir is not None:
-        from mdiff_jax.training.run_dir import load_params
-
-        if not Path(workdir, "config.json").is_file():
-            raise app.UsageError(f"{workdir}: not a run directory (no config.json)")
-        if heads:
-            raise app.UsageError("--heads applies to --random_init_config only")
-        return load_params(workdir)
-    spec = importlib.util.spec_from_file_location("highway_config", random_init_config)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    config = module.get_config()
-    if heads:
-        config.model.strategies = tuple(heads)
-    return config, network.random_params(config, seed=0)
 
 
 def main(argv):

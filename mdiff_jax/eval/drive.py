@@ -9,7 +9,6 @@ draws the speed with the switch points.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -23,35 +22,6 @@ from mdiff_jax.sim import rollout, scenario, tracker
 
 LOG_FILE = "decisions.json"
 PLOT_FILE = "speed.png"
-
-
-def load_model(workdir: str | None = None, random_init_config: str | None = None):
-    """``(config, params)``: a run directory's EMA parameters, or fresh ones for a config file (a smoke test).
-
-    Args:
-        workdir: a run directory (:mod:`mdiff_jax.training.run_dir` layout).
-        random_init_config: a config file with ``get_config()``; the parameters are ``network.init_params``
-            (as ``experiments.evaluate --random_init_config``).
-
-    Raises:
-        ValueError: unless exactly one of the two is given.
-    """
-    if (workdir is None) == (random_init_config is None):
-        raise ValueError("give exactly one of a model workdir and a random-init config file")
-    if workdir is not None:
-        from mdiff_jax.training.run_dir import load_params  # pylint: disable=import-outside-toplevel
-
-        return load_params(workdir)
-    from mdiff_jax.model import network  # pylint: disable=import-outside-toplevel
-
-    path = Path(random_init_config)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such config file: {path}")
-    spec = importlib.util.spec_from_file_location("drive_config", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    config = module.get_config()
-    return config, network.init_params(config, jax.random.key(0))
 
 
 def load_scenario(path) -> dict:

@@ -16,7 +16,6 @@ Plans come from :func:`mdiff_jax.planner.plan_all_strategies` (one encoding, one
 from __future__ import annotations
 
 import functools
-import importlib.util
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from mdiff_jax.eval.plot_scene import plt  # matplotlib with the file-only backe
 from mdiff_jax.model import network
 from mdiff_jax.planner import plan_all_strategies
 from mdiff_jax.rl import rewards
+from mdiff_jax.training.run_dir import load_model
 
 STRATEGY_COLORS = {"base": "#607d8b", "aggressive": "#d62728", "conservative": "#1f77b4", "comfortable": "#2ca02c"}
 _EXTRA_COLORS = ("#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
@@ -45,33 +45,6 @@ def strategy_color(name: str, index: int = 0) -> str:
 
 # ----------------------------------------------------------------------------------------------------------------
 # Inputs.
-
-
-def load_model(workdir: str | None = None, random_init_config: str | None = None):
-    """``(config, params)``: a run directory's EMA parameters, or random ones for a config file with ``get_config()``
-    (a smoke test without a trained model, as ``experiments.evaluate --random_init_config``). The random weights are
-    ``network.random_params`` (every layer non-zero, every head different, built without compiling), not the
-    adaLN-Zero ``init_params`` whose heads all plan the same trajectory, so the figures show K distinct plans.
-
-    Raises:
-        ValueError: unless exactly one of the two is given. FileNotFoundError: no such workdir / config file.
-    """
-    if (workdir is None) == (random_init_config is None):
-        raise ValueError("give exactly one of --workdir and --random_init_config")
-    if workdir is not None:
-        from mdiff_jax.training.run_dir import load_params  # orbax only when a workdir is read
-
-        if not Path(workdir, "config.json").is_file():
-            raise FileNotFoundError(f"{workdir}: not a run directory (no config.json)")
-        return load_params(workdir)
-    path = Path(random_init_config)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such config file: {path}")
-    spec = importlib.util.spec_from_file_location("figure_config", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    config = module.get_config()
-    return config, network.random_params(config, seed=0)
 
 
 def load_scene_file(path, config) -> dict:

@@ -9,6 +9,7 @@ it in ``<workdir>/init.json``; :func:`init_chain` follows these records (e.g. to
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -125,6 +126,57 @@ def load_params(workdir, ema: bool = True, step: int | None = None):
     state, _ = load_state_tree(workdir, step)
     params = state["ema_params" if ema else "params"]
     return config, jax.tree.map(np.asarray, params)
+
+
+def load_config_file(path) -> ml_collections.ConfigDict:
+    """``get_config()`` of an experiment config file (what ``--config=FILE`` flags load, for programs that take a
+    config path as a plain flag).
+
+    Raises:
+        FileNotFoundError: no such file. AttributeError: the file defines no ``get_config``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such config file: {path}")
+    spec = importlib.util.spec_from_file_location(f"config_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise AttributeError(f"{path}: defines no get_config()")
+    return module.get_config()
+
+
+def load_model(workdir=None, random_init_config=None, strategies=None):
+    """``(config, params)`` for the evaluation programs: a run directory's EMA parameters, or random weights for a
+    config file (``--random_init_config``: a smoke test without a trained model).
+
+    The random weights are ``network.random_params`` (every layer non-zero, every head different, built without
+    compiling), not the adaLN-Zero ``init_params``, whose heads all plan the same trajectory.
+
+    Args:
+        workdir: a run directory.
+        random_init_config: a config file with ``get_config()``.
+        strategies: head names replacing the config's (random weights only), e.g. to compare heads of a
+            single-head pre-training config.
+
+    Raises:
+        ValueError: unless exactly one source is given, or ``strategies`` with a workdir.
+        FileNotFoundError: a workdir without ``config.json`` or a missing config file.
+    """
+    if (workdir is None) == (random_init_config is None):
+        raise ValueError("give exactly one of --workdir and --random_init_config")
+    if workdir is not None:
+        if strategies:
+            raise ValueError("head names can only be chosen for random weights (--random_init_config)")
+        if not Path(workdir, CONFIG_FILE).is_file():
+            raise FileNotFoundError(f"{workdir}: not a run directory (no {CONFIG_FILE})")
+        return load_params(workdir)
+    from mdiff_jax.model import network
+
+    config = load_config_file(random_init_config)
+    if strategies:
+        config.model.strategies = tuple(strategies)
+    return config, network.random_params(config, seed=0)
 
 
 def write_params_run(workdir, config, params, ema_params=None, step: int = 0, seed: int = 0) -> Path:
