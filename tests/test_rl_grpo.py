@@ -184,12 +184,34 @@ def test_only_the_head_changes_and_the_ratio_moves_off_policy(setup):
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), state["old_head"], head))
 
 
-def test_a_few_steps_increase_the_rewarded_speed():
-    config, params, step, batch = setup_for("trajectory_gaussian")  # reward: velocity only
+def _rewarded_speeds(config, params, step, batch, steps: int = 6) -> list[float]:
+    """Mean ego speed of each group sampled by pi_old over ``steps`` on-policy GRPO steps (pi_old synced each step)."""
     state = grpo.init_grpo_state(config, params, STRATEGY, jax.random.key(2))
     speeds = []
-    for _ in range(6):  # on-policy GRPO: pi_old synchronised after every step
+    for _ in range(steps):
         state, metrics = step(state, batch)
         state = grpo.sync_old_policy(state, STRATEGY)
-        speeds.append(float(metrics["reward/velocity_mean"]))  # mean ego speed of the group sampled by pi_old
+        speeds.append(float(metrics["reward/velocity_mean"]))
+    return speeds
+
+
+def test_a_few_steps_increase_the_rewarded_speed():
+    config, params, step, batch = setup_for("trajectory_gaussian")  # reward: velocity only
+    speeds = _rewarded_speeds(config, params, step, batch)
     assert speeds[-1] > 1.2 * speeds[0], speeds
+
+
+def test_the_update_follows_the_sign_of_the_reward():
+    """With the speed reward negated, the same steps slow the head down: the update follows the advantages, not a
+    drift that any perturbation of the head would cause (with large Adam steps the toy head's speed grows under
+    either sign, hence the smaller learning rate here)."""
+    config, params, _, batch = setup_for("trajectory_gaussian")
+    speeds = {}
+    for sign in (1.0, -1.0):
+        c = config.copy_and_resolve_references()
+        c.grpo.learning_rate = 1e-3
+        c.grpo.rewards.explicit[STRATEGY] = ml_collections.ConfigDict({"velocity": sign})
+        speeds[sign] = _rewarded_speeds(c, params, grpo.make_grpo_step(c, STRATEGY), batch, steps=8)
+    faster, slower = speeds[1.0], speeds[-1.0]
+    assert slower[0] == pytest.approx(faster[0], rel=1e-5)  # the same first group, before any update
+    assert faster[-1] > 1.05 * faster[0] and slower[-1] < 0.99 * slower[0], speeds
