@@ -18,13 +18,18 @@ def get_config():
     c.model.route_mixer_tokens = 16
     c.model.route_mixer_channels = 32
     c.model.preproj_hidden = 128
+    # The nearest 40 lanes and 16 neighbours (synthetic scenes average 36 lanes within 100 m and 28 agents): the
+    # encoder's cost is linear in the slots, and every slot is computed, padded or not.
+    c.data.lane_num = 40
+    c.data.agent_num = 16
     c.data.num_synthetic = 2000
     c.data.num_eval = 100
-    c.train.batch_size = 32
-    c.train.num_steps = 1500
+    # 2,000 steps of 16 beat 1,000 of 32 (same scenes seen): ADE 5.44 m vs 6.54 m (constant velocity 6.73 m).
+    c.train.batch_size = 16
+    c.train.num_steps = 2000
     c.train.learning_rate = 1e-3
     c.train.warmup_epochs = 2
-    c.train.ema_decay = 0.99  # a 100-step horizon: 0.999 would leave a fifth of the initial weights after 1,500 steps
+    c.train.ema_decay = 0.99  # a 100-step horizon: 0.999 would leave a seventh of the initial weights after 2,000 steps
     c.train.augment = False
     c.train.log_every = 25
     c.train.checkpoint_every = 250
