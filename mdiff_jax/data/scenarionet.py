@@ -80,10 +80,10 @@ from mdiff_jax.data.synthetic.assembly import (
     SIM_ROUTE_LANES,
     SIM_SUCCESSORS,
     EgoFrame,
-    _lane_features,
-    _nearest_fill,
-    _padded,
+    nearest_fill,
+    padded,
     ego_current_state,
+    fill_lane_slots,
     select_neighbours,
 )
 from mdiff_jax.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, EGO_WIDTH
@@ -830,24 +830,24 @@ def convert_window(src: SourceScene, route: Sequence[int], current: int, data_co
     distance_now = np.linalg.norm(xy[:, now], axis=-1)
     chosen = select_neighbours(kind, valid[:, now], distance_now, c.agent_num)
     past = np.arange(tl)
-    frames = past[_nearest_fill(valid[chosen][:, past])] if len(chosen) else np.zeros((0, tl), np.int64)
+    frames = past[nearest_fill(valid[chosen][:, past])] if len(chosen) else np.zeros((0, tl), np.int64)
     rows = chosen[:, None]
     h = heading[rows, frames]
     sizes = np.broadcast_to(size[chosen][:, None, :], h.shape + (2,))
     one_hot = np.broadcast_to(np.eye(3)[kind[chosen]][:, None, :], h.shape + (3,))
     past_rows = np.concatenate([xy[rows, frames], np.cos(h)[..., None], np.sin(h)[..., None], velocity[rows, frames],
                                 sizes, one_hot], -1)
-    scene["neighbor_agents_past"] = _padded(past_rows.reshape(len(chosen), tl, c.agent_state_dim), c.agent_num)
+    scene["neighbor_agents_past"] = padded(past_rows.reshape(len(chosen), tl, c.agent_state_dim), c.agent_num)
     future_rows = np.concatenate([xy[chosen, future], heading[chosen, future][..., None]], -1)
     future_rows = np.where(valid[chosen, future][..., None], future_rows, 0.0)
-    scene["neighbor_agents_future"] = _padded(future_rows.reshape(len(chosen), future_len, 3), c.agent_num)
+    scene["neighbor_agents_future"] = padded(future_rows.reshape(len(chosen), future_len, 3), c.agent_num)
 
     statics = np.flatnonzero((kind == STATIC) & valid[:, now])
     statics = statics[np.argsort(distance_now[statics], kind="stable")][: c.static_objects_num]
     hs = heading[statics, now]
     static_rows = np.concatenate([xy[statics, now], np.cos(hs)[:, None], np.sin(hs)[:, None], size[statics],
                                   np.eye(4)[src.static_type[others][statics]]], -1)
-    scene["static_objects"] = _padded(static_rows.reshape(len(statics), c.static_objects_state_dim),
+    scene["static_objects"] = padded(static_rows.reshape(len(statics), c.static_objects_state_dim),
                                       c.static_objects_num)
 
     # Lanes and route lanes.
@@ -858,15 +858,8 @@ def convert_window(src: SourceScene, route: Sequence[int], current: int, data_co
     light_now = src.lights[:, current]
     on_route = np.zeros(len(lanes), bool)
     on_route[list(route)] = True
-    for prefix, count, points, member in (("lanes", c.lane_num, c.lane_len, np.ones(len(lanes), bool)),
-                                          ("route_lanes", c.route_num, c.route_len, on_route)):
-        sel = np.flatnonzero(member & (lane_distance <= QUERY_RADIUS))
-        sel = sel[np.argsort(lane_distance[sel], kind="stable")][:count]
-        centre, left, right = (frame.points(p[sel]) for p in lanes.polylines(points))
-        scene[prefix] = _padded(_lane_features(centre, left, right, light_now[sel]), count)
-        known = lanes.has_speed_limit[sel]
-        scene[f"{prefix}_speed_limit"] = _padded(np.where(known, lanes.speed_limit[sel], 0.0)[:, None], count)
-        scene[f"{prefix}_has_speed_limit"] = _padded(known[:, None], count, False, bool)
+    fill_lane_slots(scene, c, frame, lanes.polylines, lane_distance, on_route, light_now, lanes.speed_limit,
+                    lanes.has_speed_limit)
 
     lane_rows = _sim_lane_records(scene, src, route, frame, ego["xy"][present], idx)
     _sim_agent_records(scene, src, others, chosen, statics, lane_rows, ego, xy, heading, velocity, valid, size,
@@ -928,12 +921,12 @@ def _sim_lane_records(scene, src: SourceScene, route, frame: EgoFrame, ego_path:
     new_index = np.full(len(lanes) + 1, -1)
     new_index[keep] = np.arange(len(keep))
     centre, left, right = (frame.points(p[keep]) for p in (centre_all, left_all, right_all))
-    scene["sim_lane_centerline"] = _padded(centre, SIM_NUM_LANES)
-    scene["sim_lane_left"] = _padded(left, SIM_NUM_LANES)
-    scene["sim_lane_right"] = _padded(right, SIM_NUM_LANES)
-    scene["sim_lane_valid"] = _padded(np.ones(centre.shape[:2], bool), SIM_NUM_LANES, False, bool)
-    scene["sim_lane_speed_limit"] = _padded(lanes.speed_limit[keep], SIM_NUM_LANES)
-    scene["sim_lane_has_speed_limit"] = _padded(lanes.has_speed_limit[keep], SIM_NUM_LANES, False, bool)
+    scene["sim_lane_centerline"] = padded(centre, SIM_NUM_LANES)
+    scene["sim_lane_left"] = padded(left, SIM_NUM_LANES)
+    scene["sim_lane_right"] = padded(right, SIM_NUM_LANES)
+    scene["sim_lane_valid"] = padded(np.ones(centre.shape[:2], bool), SIM_NUM_LANES, False, bool)
+    scene["sim_lane_speed_limit"] = padded(lanes.speed_limit[keep], SIM_NUM_LANES)
+    scene["sim_lane_has_speed_limit"] = padded(lanes.has_speed_limit[keep], SIM_NUM_LANES, False, bool)
 
     def remap(lists, width):
         out = np.full((len(keep), width), -1, np.int64)
@@ -942,14 +935,14 @@ def _sim_lane_records(scene, src: SourceScene, route, frame: EgoFrame, ego_path:
             out[row, : len(kept)] = kept
         return out
 
-    scene["sim_lane_successors"] = _padded(remap(lanes.successors, SIM_SUCCESSORS), SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_left_neighbor"] = _padded(remap(lanes.left_neighbors, 1)[:, 0], SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_right_neighbor"] = _padded(remap(lanes.right_neighbors, 1)[:, 0], SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_roadblock"] = _padded(lanes.roadblock[keep], SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_is_connector"] = _padded(lanes.is_connector[keep], SIM_NUM_LANES, False, bool)
-    scene["sim_traffic_light"] = _padded(src.lights[keep][:, idx], SIM_NUM_LANES, UNKNOWN, np.int8)
+    scene["sim_lane_successors"] = padded(remap(lanes.successors, SIM_SUCCESSORS), SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_left_neighbor"] = padded(remap(lanes.left_neighbors, 1)[:, 0], SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_right_neighbor"] = padded(remap(lanes.right_neighbors, 1)[:, 0], SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_roadblock"] = padded(lanes.roadblock[keep], SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_is_connector"] = padded(lanes.is_connector[keep], SIM_NUM_LANES, False, bool)
+    scene["sim_traffic_light"] = padded(src.lights[keep][:, idx], SIM_NUM_LANES, UNKNOWN, np.int8)
     kept_route = [int(new_index[r]) for r in route if new_index[r] >= 0]
-    scene["sim_route_lanes"] = _padded(np.array(kept_route, np.int64), SIM_ROUTE_LANES, -1, np.int32)
+    scene["sim_route_lanes"] = padded(np.array(kept_route, np.int64), SIM_ROUTE_LANES, -1, np.int32)
     return {"centre": centre, "polygon": np.concatenate([left, right[:, ::-1]], axis=1)}
 
 
@@ -976,24 +969,24 @@ def _sim_agent_records(scene, src: SourceScene, others, chosen, statics, lane_ro
     v = valid[rows]
     state = np.concatenate([xy[rows], heading[rows][..., None], velocity[rows]], -1)
     kind = src.kind[others][rows]
-    scene["sim_agent_state"] = _padded(np.where(v[..., None], state, 0.0), SIM_NUM_AGENTS)
-    scene["sim_agent_valid"] = _padded(v, SIM_NUM_AGENTS, False, bool)
-    scene["sim_agent_size"] = _padded(size[rows], SIM_NUM_AGENTS)
-    scene["sim_agent_type"] = _padded(kind, SIM_NUM_AGENTS, -1, np.int32)
-    scene["sim_agent_static_type"] = _padded(src.static_type[others][rows], SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_state"] = padded(np.where(v[..., None], state, 0.0), SIM_NUM_AGENTS)
+    scene["sim_agent_valid"] = padded(v, SIM_NUM_AGENTS, False, bool)
+    scene["sim_agent_size"] = padded(size[rows], SIM_NUM_AGENTS)
+    scene["sim_agent_type"] = padded(kind, SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_static_type"] = padded(src.static_type[others][rows], SIM_NUM_AGENTS, -1, np.int32)
     slot = np.full(len(rows), -1)
     slot[: len(chosen)] = np.arange(len(chosen))
-    scene["sim_agent_slot"] = _padded(slot, SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_slot"] = padded(slot, SIM_NUM_AGENTS, -1, np.int32)
     static_slot = np.full(len(rows), -1)
     for n, row in enumerate(statics):
         static_slot[rows == row] = n
-    scene["sim_agent_static_slot"] = _padded(static_slot, SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_static_slot"] = padded(static_slot, SIM_NUM_AGENTS, -1, np.int32)
     agent_lane = np.full(v.shape, -1)
     road_user = np.isin(kind, (VEHICLE, BICYCLE))[:, None] & v
     if road_user.any():
         a, t = np.nonzero(road_user)
         agent_lane[a, t] = _point_lanes(polygons, centres, xy[rows][a, t], heading[rows][a, t])
-    scene["sim_agent_lane"] = _padded(agent_lane, SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_lane"] = padded(agent_lane, SIM_NUM_AGENTS, -1, np.int32)
 
 
 def _rectangle(polygon: np.ndarray) -> np.ndarray:

@@ -300,7 +300,7 @@ class EgoFrame:
         return geometry.wrap_angle(headings - self.theta)
 
 
-def _padded(rows: np.ndarray, count: int, fill=0, dtype=np.float32) -> np.ndarray:
+def padded(rows: np.ndarray, count: int, fill=0, dtype=np.float32) -> np.ndarray:
     """``rows`` [n, ...] in a [count, ...] array padded with ``fill`` (n <= count)."""
     shape = (count,) + rows.shape[1:]
     out = np.zeros(shape, dtype) if fill == 0 else np.full(shape, fill, dtype)
@@ -308,14 +308,44 @@ def _padded(rows: np.ndarray, count: int, fill=0, dtype=np.float32) -> np.ndarra
     return out
 
 
-def _lane_features(centre, left, right, light_state) -> np.ndarray:
+def lane_features(centre, left, right, light_state) -> np.ndarray:
     """[L, P, 12] x, y, dx, dy, left-centre, right-centre, light one-hot (ego frame)."""
     delta = np.concatenate([np.diff(centre, axis=1), np.zeros_like(centre[:, :1])], axis=1)
     one_hot = np.broadcast_to(np.eye(4)[light_state][:, None, :], centre.shape[:2] + (4,))
     return np.concatenate([centre, delta, left - centre, right - centre, one_hot], axis=-1)
 
 
-def _nearest_fill(valid: np.ndarray) -> np.ndarray:
+def fill_lane_slots(scene: dict, data_config, frame, polylines, lane_distance: np.ndarray, on_route: np.ndarray,
+                    light_state: np.ndarray, speed_limit: np.ndarray, limit_known: np.ndarray) -> None:
+    """Writes ``lanes`` / ``route_lanes`` and their speed-limit keys: the lanes within :data:`QUERY_RADIUS` of the
+    ego, nearest first, cut to the slot count, resampled to the slot's points, in the ego frame.
+
+    Shared by the synthetic scenes and the ScenarioNet converter, so both fill the slots by one rule.
+
+    Args:
+        scene: the scene dict being built (written in place).
+        data_config: ``config.data`` (slot counts and points per lane).
+        frame: the :class:`EgoFrame` at the current step.
+        polylines: ``points -> (centre, left, right)`` world polylines [L, points, 2] of every lane.
+        lane_distance: [L] distance from the ego to each lane (m).
+        on_route: [L] bool, the lane belongs to the route.
+        light_state, speed_limit, limit_known: [L] per lane, at the current step.
+    """
+    c = data_config
+    for prefix, count, points, member in (
+        ("lanes", c.lane_num, c.lane_len, np.ones(len(lane_distance), bool)),
+        ("route_lanes", c.route_num, c.route_len, on_route),
+    ):
+        rows = np.flatnonzero(member & (lane_distance <= QUERY_RADIUS))
+        rows = rows[np.argsort(lane_distance[rows], kind="stable")][:count]
+        centre, left, right = (frame.points(poly[rows]) for poly in polylines(points))
+        scene[prefix] = padded(lane_features(centre, left, right, light_state[rows]), count)
+        known = limit_known[rows]
+        scene[f"{prefix}_speed_limit"] = padded(np.where(known, speed_limit[rows], 0.0)[:, None], count)
+        scene[f"{prefix}_has_speed_limit"] = padded(known[:, None], count, False, bool)
+
+
+def nearest_fill(valid: np.ndarray) -> np.ndarray:
     """Index of the nearest valid frame for each frame of rows [N, T] (every row has a valid frame)."""
     t = np.arange(valid.shape[1])
     last_valid = np.maximum.accumulate(np.where(valid, t, -1), axis=1)
@@ -394,16 +424,16 @@ def assemble(
     distance_now = np.linalg.norm(xy[:, now], axis=-1)
     chosen = select_neighbours(tracks.kind, tracks.valid[:, now], distance_now, c.agent_num)
     past = np.arange(now - c.time_len + 1, now + 1)
-    frames = past[_nearest_fill(tracks.valid[chosen][:, past])]
+    frames = past[nearest_fill(tracks.valid[chosen][:, past])]
     rows = chosen[:, None]
     h = heading[rows, frames]
     sizes = np.broadcast_to(tracks.size[chosen][:, None, :], h.shape + (2,))
     one_hot = np.broadcast_to(np.eye(3)[tracks.kind[chosen]][:, None, :], h.shape + (3,))
     past_rows = np.concatenate([xy[rows, frames], np.cos(h)[..., None], np.sin(h)[..., None], velocity[rows, frames], sizes, one_hot], -1)
-    scene["neighbor_agents_past"] = _padded(past_rows.reshape(len(chosen), c.time_len, -1), c.agent_num)
+    scene["neighbor_agents_past"] = padded(past_rows.reshape(len(chosen), c.time_len, -1), c.agent_num)
     future_rows = np.concatenate([xy[chosen, future], heading[chosen, future][..., None]], -1)
     future_rows = np.where(tracks.valid[chosen, future][..., None], future_rows, 0.0)
-    scene["neighbor_agents_future"] = _padded(future_rows.reshape(len(chosen), c.future_len, 3), c.agent_num)
+    scene["neighbor_agents_future"] = padded(future_rows.reshape(len(chosen), c.future_len, 3), c.agent_num)
 
     statics = np.flatnonzero((tracks.kind == AgentType.STATIC) & tracks.valid[:, now])
     statics = statics[np.argsort(distance_now[statics], kind="stable")][: c.static_objects_num]
@@ -411,24 +441,15 @@ def assemble(
     static_rows = np.concatenate(
         [xy[statics, now], np.cos(h)[:, None], np.sin(h)[:, None], tracks.size[statics], np.eye(4)[tracks.static_type[statics]]], -1
     )
-    scene["static_objects"] = _padded(static_rows.reshape(len(statics), c.static_objects_state_dim), c.static_objects_num)
+    scene["static_objects"] = padded(static_rows.reshape(len(statics), c.static_objects_state_dim), c.static_objects_num)
 
     # Lanes and route lanes: within 100 m, nearest first, 20 points by arc length, light state now.
     dense = frame.points(lanes.dense)
     lane_distance = np.sqrt(dense[..., 0] ** 2 + dense[..., 1] ** 2).min(axis=1)
     light_state = np.where(lanes.light >= 0, lights[np.maximum(lanes.light, 0), now], Light.UNKNOWN)
     on_route = np.isin(lanes.roadblock, route_blocks)
-    for prefix, count, points, member in (
-        ("lanes", c.lane_num, c.lane_len, np.ones(len(lane_distance), bool)),
-        ("route_lanes", c.route_num, c.route_len, on_route),
-    ):
-        rows = np.flatnonzero(member & (lane_distance <= QUERY_RADIUS))
-        rows = rows[np.argsort(lane_distance[rows], kind="stable")][:count]
-        centre, left, right = (frame.points(poly[rows]) for poly in lanes.polylines(points))
-        scene[prefix] = _padded(_lane_features(centre, left, right, light_state[rows]), count)
-        known = lanes.limit_known[rows]
-        scene[f"{prefix}_speed_limit"] = _padded(np.where(known, lanes.speed_limit[rows], 0.0)[:, None], count)
-        scene[f"{prefix}_has_speed_limit"] = _padded(known[:, None], count, False, bool)
+    fill_lane_slots(scene, c, frame, lanes.polylines, lane_distance, on_route, light_state, lanes.speed_limit,
+                    lanes.limit_known)
 
     lane_index = _sim_lane_records(scene, lanes, route_blocks, lights, frame, ego["xy"])
     _sim_agent_records(scene, tracks, lanes, lane_index, chosen, statics, ego, xy, heading, velocity)
@@ -454,24 +475,24 @@ def _sim_lane_records(scene, lanes: LaneTable, route_blocks, lights, frame: EgoF
     remap = lambda rows: new_index[rows]  # noqa: E731  (rows of -1 hit the last entry, which stays -1)
 
     centre, left, right = (frame.points(poly[keep]) for poly in lanes.polylines(SIM_LANE_POINTS))
-    scene["sim_lane_centerline"] = _padded(centre, SIM_NUM_LANES)
-    scene["sim_lane_left"] = _padded(left, SIM_NUM_LANES)
-    scene["sim_lane_right"] = _padded(right, SIM_NUM_LANES)
-    scene["sim_lane_valid"] = _padded(np.ones(centre.shape[:2], bool), SIM_NUM_LANES, False, bool)
-    scene["sim_lane_speed_limit"] = _padded(np.where(lanes.limit_known, lanes.speed_limit, 0.0)[keep], SIM_NUM_LANES)
-    scene["sim_lane_has_speed_limit"] = _padded(lanes.limit_known[keep], SIM_NUM_LANES, False, bool)
-    scene["sim_lane_successors"] = _padded(remap(lanes.successors[keep]), SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_left_neighbor"] = _padded(remap(lanes.left_neighbor[keep]), SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_right_neighbor"] = _padded(remap(lanes.right_neighbor[keep]), SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_roadblock"] = _padded(lanes.roadblock[keep], SIM_NUM_LANES, -1, np.int32)
-    scene["sim_lane_is_connector"] = _padded(lanes.is_connector[keep], SIM_NUM_LANES, False, bool)
+    scene["sim_lane_centerline"] = padded(centre, SIM_NUM_LANES)
+    scene["sim_lane_left"] = padded(left, SIM_NUM_LANES)
+    scene["sim_lane_right"] = padded(right, SIM_NUM_LANES)
+    scene["sim_lane_valid"] = padded(np.ones(centre.shape[:2], bool), SIM_NUM_LANES, False, bool)
+    scene["sim_lane_speed_limit"] = padded(np.where(lanes.limit_known, lanes.speed_limit, 0.0)[keep], SIM_NUM_LANES)
+    scene["sim_lane_has_speed_limit"] = padded(lanes.limit_known[keep], SIM_NUM_LANES, False, bool)
+    scene["sim_lane_successors"] = padded(remap(lanes.successors[keep]), SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_left_neighbor"] = padded(remap(lanes.left_neighbor[keep]), SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_right_neighbor"] = padded(remap(lanes.right_neighbor[keep]), SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_roadblock"] = padded(lanes.roadblock[keep], SIM_NUM_LANES, -1, np.int32)
+    scene["sim_lane_is_connector"] = padded(lanes.is_connector[keep], SIM_NUM_LANES, False, bool)
     light_log = np.where(lanes.light[keep, None] >= 0, lights[np.maximum(lanes.light[keep], 0)], Light.UNKNOWN)
-    scene["sim_traffic_light"] = _padded(light_log, SIM_NUM_LANES, Light.UNKNOWN, np.int8)
+    scene["sim_traffic_light"] = padded(light_log, SIM_NUM_LANES, Light.UNKNOWN, np.int8)
     route = []
     for block in route_blocks:
         members = np.flatnonzero(lanes.roadblock[keep] == block)
         route += list(members[np.argsort(lanes.slot[keep][members], kind="stable")])
-    scene["sim_route_lanes"] = _padded(np.array(route, np.int64), SIM_ROUTE_LANES, -1, np.int32)
+    scene["sim_route_lanes"] = padded(np.array(route, np.int64), SIM_ROUTE_LANES, -1, np.int32)
     return new_index
 
 
@@ -501,19 +522,19 @@ def _sim_agent_records(scene, tracks, lanes, lane_index, chosen, statics, ego, x
     state[:n, :, :2], state[:n, :, 2], state[:n, :, 3:] = xy[rows], heading[rows], velocity[rows]
     state[:n][~valid] = 0.0
     scene["sim_agent_state"] = state
-    scene["sim_agent_valid"] = _padded(valid, SIM_NUM_AGENTS, False, bool)
-    scene["sim_agent_size"] = _padded(tracks.size[rows], SIM_NUM_AGENTS)
-    scene["sim_agent_type"] = _padded(tracks.kind[rows], SIM_NUM_AGENTS, -1, np.int32)
-    scene["sim_agent_static_type"] = _padded(tracks.static_type[rows], SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_valid"] = padded(valid, SIM_NUM_AGENTS, False, bool)
+    scene["sim_agent_size"] = padded(tracks.size[rows], SIM_NUM_AGENTS)
+    scene["sim_agent_type"] = padded(tracks.kind[rows], SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_static_type"] = padded(tracks.static_type[rows], SIM_NUM_AGENTS, -1, np.int32)
     slot = np.full(len(rows), -1)
     slot[: len(chosen)] = np.arange(len(chosen))
-    scene["sim_agent_slot"] = _padded(slot, SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_slot"] = padded(slot, SIM_NUM_AGENTS, -1, np.int32)
     static_slot = np.full(len(rows), -1)
     for n, row in enumerate(statics):
         static_slot[rows == row] = n
-    scene["sim_agent_static_slot"] = _padded(static_slot, SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_static_slot"] = padded(static_slot, SIM_NUM_AGENTS, -1, np.int32)
     agent_lane = lane_index[lanes.locate(tracks.lane_key[rows], tracks.lane_station[rows])]
-    scene["sim_agent_lane"] = _padded(np.where(valid, agent_lane, -1), SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_lane"] = padded(np.where(valid, agent_lane, -1), SIM_NUM_AGENTS, -1, np.int32)
     scene["sim_num_steps"] = np.int32(steps)
     scene["sim_current_index"] = np.int32(scene["neighbor_agents_past"].shape[1] - 1)
     scene["sim_dt"] = np.float32(clock.DT)
