@@ -228,20 +228,40 @@ def test_embedding_cache_survives_eviction(monkeypatch):
 
     monkeypatch.setattr(embedding, "_EMBEDDING_CACHE_SIZE", 2)
     encoder = CountingEncoder()
-    backend = embedding.EmbeddingBackend(encoder=encoder, classifier=embedding.load_shipped_classifier())
+    backend = embedding.EmbeddingBackend(encoder=encoder, classifier=embedding.default_classifier())
     vectors = backend.embed(["a", "bb", "ccc", "a"])  # more new texts than the cache holds
     np.testing.assert_array_equal(vectors[:, 0], [1, 2, 3, 1])
     backend.embed(["ccc"])
     assert encoder.encoded == ["a", "bb", "ccc"]  # "ccc" came from the cache
 
 
-def test_shipped_classifier_is_current():
-    classifier = embedding.load_shipped_classifier()
-    assert classifier.training_digest == embedding.file_digest(dataset.TRAIN_PATH), (
-        "retrain with: python -m experiments.train_intent"
-    )
+def test_default_classifier_is_trained_on_the_current_training_file():
+    classifier = embedding.default_classifier()
+    assert classifier.training_digest == embedding.file_digest(dataset.TRAIN_PATH)
+    assert embedding.classifier_path().is_file()
     assert set(classifier.labels) == set(intent.INTENT_LABELS)
     assert classifier.weights.shape == (384, len(classifier.labels))
+
+
+def test_classifier_cache_is_keyed_by_the_training_file_and_survives_corruption(tmp_path, monkeypatch, caplog):
+    monkeypatch.setenv(embedding.CACHE_ENV, str(tmp_path / "cache"))
+    lines = [json.dumps({"text": text, "strategy": strategy}) for text, strategy in [
+        ("I'm late, hurry", "aggressive"), ("please drive carefully", "conservative"),
+        ("keep it smooth, I'm carrying a cake", "comfortable"), ("take me home", "base")]]
+    lines.append(json.dumps({"text": "thanks", "strategy": "base", "no_preference": True}))
+    training = tmp_path / "train.jsonl"
+    training.write_text("\n".join(lines) + "\n")
+    first = embedding.default_classifier(training)
+    path = embedding.classifier_path(training)
+    assert path.is_file() and first.training_digest == embedding.file_digest(training)
+    np.testing.assert_array_equal(embedding.default_classifier(training).weights, first.weights.astype(np.float32))
+    path.write_bytes(b"not an npz")
+    with caplog.at_level("WARNING"):
+        again = embedding.default_classifier(training)
+    assert str(path) in caplog.text and "unreadable" in caplog.text
+    np.testing.assert_allclose(again.weights, first.weights)
+    training.write_text("\n".join(lines + [json.dumps({"text": "just drive", "strategy": "base"})]) + "\n")
+    assert embedding.classifier_path(training) != path  # an edited training file gets its own cache entry
 
 
 def test_training_is_fast_and_learns_a_toy_set():

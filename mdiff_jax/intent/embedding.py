@@ -2,9 +2,10 @@
 
 Clause scorer. A softmax regression maps a unit-norm MiniLM embedding of the clause to probabilities over
 :data:`~mdiff_jax.intent.decision.INTENT_LABELS`. It is trained (full-batch Adam, class-balanced cross-entropy,
-L2 penalty, in JAX/optax) on ``data/intent_train.jsonl`` and shipped as ``data/embedding_classifier.npz`` together
-with the SHA-256 of the file it was trained on, so loading it never re-embeds the training set. Retrain with
-``python -m experiments.train_intent`` after editing the training file.
+L2 penalty, in JAX/optax) on ``data/intent_train.jsonl``. The fit is deterministic and takes about ten seconds, so
+the repository ships the training file, not weights: the first use trains it and caches it under
+:func:`cache_dir` keyed by the training file's SHA-256 (:func:`default_classifier`), so later processes load it and
+an edited training file is retrained automatically. ``python -m experiments.train_intent`` does the same on demand.
 
 Why a blend. On its own the regression scored 0.82-0.89 on fresh held-out sets: mean-pooled sentence embeddings
 place "slow down" next to "speed up" and give bare destinations or small talk a vague preference. The transparent
@@ -39,7 +40,7 @@ import optax
 from mdiff_jax.intent import dataset, keyword, minilm, rules
 from mdiff_jax.intent.decision import INTENT_LABELS, NO_PREFERENCE
 
-ARTIFACT_PATH = dataset.DATA_DIR / "embedding_classifier.npz"
+CACHE_ENV = "MDIFF_CACHE_DIR"  # where trained artefacts are cached (default: ~/.cache/mdiff_jax)
 _EMBEDDING_CACHE_SIZE = 8192  # about 12 MB of 384-d float32 vectors
 # Blend weights, chosen on the development split (data/intent_dev.jsonl) and the training split's 5-fold
 # out-of-fold accuracy; the held-out split played no part. Neighbouring values score within about a point.
@@ -211,7 +212,7 @@ class EmbeddingBackend:
 
         Args:
             encoder: sentence encoder; defaults to the shared MiniLM encoder.
-            classifier: clause classifier; defaults to the shipped artifact.
+            classifier: clause classifier; defaults to :func:`default_classifier`.
             lexicon_weight: weight of the lexicon's probabilities on clauses where it finds cues (0: embedding only).
             no_cue_none_weight: probability mass moved to "none" on clauses without cues.
 
@@ -222,7 +223,7 @@ class EmbeddingBackend:
             if not 0.0 <= weight <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {weight}")
         self.encoder = encoder or minilm.default_encoder()
-        self.classifier = classifier or load_shipped_classifier()
+        self.classifier = classifier or default_classifier()
         self.lexicon_weight = lexicon_weight
         self.no_cue_none_weight = no_cue_none_weight
         self._cache: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
@@ -284,33 +285,49 @@ class EmbeddingBackend:
         return rules.read_utterance(utterance, self.score, evidence=self.evidence)
 
 
-def load_shipped_classifier(path: str | os.PathLike[str] = ARTIFACT_PATH) -> SoftmaxClassifier:
-    """Loads the shipped classifier, warning when it was trained on another version of the training file.
+def cache_dir() -> pathlib.Path:
+    """The artefact cache: ``$MDIFF_CACHE_DIR`` if set, else ``~/.cache/mdiff_jax``."""
+    return pathlib.Path(os.environ.get(CACHE_ENV) or pathlib.Path.home() / ".cache" / "mdiff_jax")
 
-    Args:
-        path: the ``.npz`` artifact.
 
-    Returns:
-        The classifier.
+def classifier_path(training_file: str | os.PathLike[str] = dataset.TRAIN_PATH) -> pathlib.Path:
+    """Where the classifier trained on ``training_file`` (its current bytes) is cached."""
+    return cache_dir() / "intent" / f"embedding_classifier_{file_digest(training_file)[:16]}.npz"
 
-    Raises:
-        FileNotFoundError: when the artifact is missing (run ``python -m experiments.train_intent``).
-    """
+
+def save_classifier(classifier: SoftmaxClassifier, path: str | os.PathLike[str]) -> None:
+    """Writes ``classifier`` atomically (a temporary file renamed into place), creating the directory."""
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"No intent classifier at {path}; create it with: python -m experiments.train_intent")
-    classifier = SoftmaxClassifier.load(path)
-    if dataset.TRAIN_PATH.is_file() and classifier.training_digest != file_digest(dataset.TRAIN_PATH):
-        logging.warning(
-            "Intent classifier %s was trained on another version of %s; "
-            "retrain with: python -m experiments.train_intent",
-            path,
-            dataset.TRAIN_PATH,
-        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    classifier.save(temporary)
+    os.replace(temporary, path)
+
+
+def default_classifier(training_file: str | os.PathLike[str] = dataset.TRAIN_PATH) -> SoftmaxClassifier:
+    """The classifier of ``training_file``: loaded from the cache, or trained and cached on first use.
+
+    A cached file that cannot be read, or that was trained on other bytes, is reported (naming it) and replaced by a
+    fresh fit: it is a cache, nothing else is stored there.
+    """
+    path = classifier_path(training_file)
+    digest = file_digest(training_file)
+    if path.is_file():
+        try:
+            classifier = SoftmaxClassifier.load(path)
+        except (OSError, ValueError, KeyError) as error:
+            logging.warning("Intent classifier cache %s is unreadable (%s); retraining", path, error)
+        else:
+            if classifier.training_digest == digest:
+                return classifier
+            logging.warning("Intent classifier cache %s belongs to another training file; retraining", path)
+    logging.info("Training the intent classifier on %s (cached at %s)", training_file, path)
+    classifier = train_from_file(training_file)
+    save_classifier(classifier, path)
     return classifier
 
 
 @functools.lru_cache(maxsize=1)
 def default_backend() -> EmbeddingBackend:
-    """The process-wide embedding backend (shared encoder and shipped classifier)."""
+    """The process-wide embedding backend (shared encoder, default classifier)."""
     return EmbeddingBackend()
