@@ -85,6 +85,7 @@ from mdiff_jax.data.synthetic.assembly import (
     ego_current_state,
     fill_lane_slots,
     select_neighbours,
+    write_sim_agent_rows,
 )
 from mdiff_jax.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, EGO_WIDTH
 
@@ -970,23 +971,12 @@ def _sim_agent_records(scene, src: SourceScene, others, chosen, statics, lane_ro
     state = np.concatenate([xy[rows], heading[rows][..., None], velocity[rows]], -1)
     kind = src.kind[others][rows]
     scene["sim_agent_state"] = padded(np.where(v[..., None], state, 0.0), SIM_NUM_AGENTS)
-    scene["sim_agent_valid"] = padded(v, SIM_NUM_AGENTS, False, bool)
-    scene["sim_agent_size"] = padded(size[rows], SIM_NUM_AGENTS)
-    scene["sim_agent_type"] = padded(kind, SIM_NUM_AGENTS, -1, np.int32)
-    scene["sim_agent_static_type"] = padded(src.static_type[others][rows], SIM_NUM_AGENTS, -1, np.int32)
-    slot = np.full(len(rows), -1)
-    slot[: len(chosen)] = np.arange(len(chosen))
-    scene["sim_agent_slot"] = padded(slot, SIM_NUM_AGENTS, -1, np.int32)
-    static_slot = np.full(len(rows), -1)
-    for n, row in enumerate(statics):
-        static_slot[rows == row] = n
-    scene["sim_agent_static_slot"] = padded(static_slot, SIM_NUM_AGENTS, -1, np.int32)
     agent_lane = np.full(v.shape, -1)
     road_user = np.isin(kind, (VEHICLE, BICYCLE))[:, None] & v
     if road_user.any():
         a, t = np.nonzero(road_user)
         agent_lane[a, t] = _point_lanes(polygons, centres, xy[rows][a, t], heading[rows][a, t])
-    scene["sim_agent_lane"] = padded(agent_lane, SIM_NUM_AGENTS, -1, np.int32)
+    write_sim_agent_rows(scene, rows, chosen, statics, v, size[rows], kind, src.static_type[others][rows], agent_lane)
 
 
 def _rectangle(polygon: np.ndarray) -> np.ndarray:

@@ -522,10 +522,29 @@ def _sim_agent_records(scene, tracks, lanes, lane_index, chosen, statics, ego, x
     state[:n, :, :2], state[:n, :, 2], state[:n, :, 3:] = xy[rows], heading[rows], velocity[rows]
     state[:n][~valid] = 0.0
     scene["sim_agent_state"] = state
+    agent_lane = lane_index[lanes.locate(tracks.lane_key[rows], tracks.lane_station[rows])]
+    write_sim_agent_rows(scene, rows, chosen, statics, valid, tracks.size[rows], tracks.kind[rows],
+                         tracks.static_type[rows], np.where(valid, agent_lane, -1))
+    scene["sim_num_steps"] = np.int32(steps)
+    scene["sim_current_index"] = np.int32(scene["neighbor_agents_past"].shape[1] - 1)
+    scene["sim_dt"] = np.float32(clock.DT)
+
+
+def write_sim_agent_rows(scene: dict, rows: np.ndarray, chosen: np.ndarray, statics: np.ndarray, valid: np.ndarray,
+                         size: np.ndarray, kind: np.ndarray, static_type: np.ndarray, agent_lane: np.ndarray) -> None:
+    """Writes the ``sim_agent_*`` keys other than the state, padded to :data:`SIM_NUM_AGENTS` rows.
+
+    Shared by the synthetic scenes and the ScenarioNet converter.
+
+    Args:
+        rows: source row of each sim agent: the neighbour slots first (row i = slot i), then the others.
+        chosen: the source rows in the neighbour slots; statics: the source rows in the static-object slots.
+        valid, size, kind, static_type, agent_lane: per sim agent (``agent_lane`` -1 where unknown or invalid).
+    """
     scene["sim_agent_valid"] = padded(valid, SIM_NUM_AGENTS, False, bool)
-    scene["sim_agent_size"] = padded(tracks.size[rows], SIM_NUM_AGENTS)
-    scene["sim_agent_type"] = padded(tracks.kind[rows], SIM_NUM_AGENTS, -1, np.int32)
-    scene["sim_agent_static_type"] = padded(tracks.static_type[rows], SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_size"] = padded(size, SIM_NUM_AGENTS)
+    scene["sim_agent_type"] = padded(kind, SIM_NUM_AGENTS, -1, np.int32)
+    scene["sim_agent_static_type"] = padded(static_type, SIM_NUM_AGENTS, -1, np.int32)
     slot = np.full(len(rows), -1)
     slot[: len(chosen)] = np.arange(len(chosen))
     scene["sim_agent_slot"] = padded(slot, SIM_NUM_AGENTS, -1, np.int32)
@@ -533,11 +552,7 @@ def _sim_agent_records(scene, tracks, lanes, lane_index, chosen, statics, ego, x
     for n, row in enumerate(statics):
         static_slot[rows == row] = n
     scene["sim_agent_static_slot"] = padded(static_slot, SIM_NUM_AGENTS, -1, np.int32)
-    agent_lane = lane_index[lanes.locate(tracks.lane_key[rows], tracks.lane_station[rows])]
-    scene["sim_agent_lane"] = padded(np.where(valid, agent_lane, -1), SIM_NUM_AGENTS, -1, np.int32)
-    scene["sim_num_steps"] = np.int32(steps)
-    scene["sim_current_index"] = np.int32(scene["neighbor_agents_past"].shape[1] - 1)
-    scene["sim_dt"] = np.float32(clock.DT)
+    scene["sim_agent_lane"] = padded(agent_lane, SIM_NUM_AGENTS, -1, np.int32)
 
 
 def _sim_map_records(scene, network: roads.RoadNetwork, frame: EgoFrame) -> None:
