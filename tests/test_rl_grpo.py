@@ -1,7 +1,8 @@
 """GRPO of one head on a toy setup (tiny model, small data layout, 2 scenes, G = 8).
 
-Two compiled steps serve the whole file: the paper's trajectory-level Gaussian ratio (velocity-only reward, a
-large learning rate so that a few steps show learning) and the per-step ratio (the default explicit weights).
+Three compiled steps serve the whole file: the paper's trajectory-level Gaussian ratio (velocity-only reward, a
+large learning rate so that a few steps show learning), the per-step ratio (the default explicit weights) and the
+trajectory ratio under the ``grpo_tiny`` recipe (DCT-basis fit, DDIM rollouts, last-step gradient, SGD).
 """
 
 from __future__ import annotations
@@ -23,12 +24,22 @@ STRATEGY = "aggressive"
 G, B = 8, 2
 
 
+# The grpo_tiny recipe (experiments/configs/grpo_tiny.py) on the trajectory ratio: DCT-basis fit, deterministic
+# DDIM rollouts, gradient through the last sampler step, plain SGD.
+DCT_RECIPE = "trajectory_dct"
+
+
 def toy_config(ratio: str) -> ml_collections.ConfigDict:
     c = get_base_config()
     c.data = small_data_config()
     c.model.hidden_dim, c.model.encoder_depth, c.model.decoder_depth, c.model.num_heads = 32, 1, 1, 2
     c = rl_config.with_grpo(c)
+    recipe = ratio == DCT_RECIPE
+    ratio = "trajectory_gaussian" if recipe else ratio
     c.grpo.group_size, c.grpo.mc_samples, c.grpo.ratio, c.grpo.kl_beta = G, 4, ratio, 0.01
+    if recipe:
+        c.grpo.trajectory_basis, c.grpo.trajectory_basis_size = "dct", 4
+        c.grpo.eta, c.grpo.mc_resim_steps, c.grpo.optimizer = 0.0, 1, "sgd"
     if ratio == "trajectory_gaussian":
         # The random toy model's samples barely depend on the noise (sigma_MC sits at the floor), so the summed KL
         # between fitted Gaussians is huge once the head moves; a negligible beta still runs the reference rollouts.
@@ -89,7 +100,7 @@ def setup_for(ratio: str):
     return _SETUPS[ratio]
 
 
-@pytest.fixture(params=["trajectory_gaussian", "per_step"])
+@pytest.fixture(params=["trajectory_gaussian", "per_step", DCT_RECIPE])
 def setup(request):
     return setup_for(request.param)
 
@@ -139,6 +150,38 @@ def test_config_is_validated_at_factory_time():
         grpo.make_grpo_step(config, STRATEGY)
     with pytest.raises(ValueError, match="sporty"):
         grpo.make_grpo_step(toy_config("per_step"), "sporty")
+    for field, value in (("optimizer", "adam"), ("trajectory_basis", "fourier"), ("trajectory_basis_size", 0)):
+        config = toy_config(DCT_RECIPE)
+        config.grpo[field] = value
+        with pytest.raises(ValueError, match=f"grpo.{field}"):
+            grpo.make_grpo_step(config, STRATEGY)
+
+
+def test_dct_coordinates_are_an_orthonormal_projection_of_the_ego_xy():
+    config = toy_config(DCT_RECIPE)
+    f, k = config.data.future_len, config.grpo.trajectory_basis_size
+    basis = np.asarray(grpo.dct_basis(f, k))
+    np.testing.assert_allclose(basis.T @ basis, np.eye(k), atol=1e-5)
+    x0 = np.random.default_rng(0).normal(size=(3, 2, 5, 1 + f, 4)).astype(np.float32)  # [G, B, P, 1 + F, 4]
+    coords = np.asarray(grpo.trajectory_coordinates(config)(jnp.asarray(x0)))
+    assert coords.shape == (3, 2, 2 * k)
+    np.testing.assert_allclose(coords.reshape(3, 2, 2, k), np.einsum("gbfc,fk->gbck", x0[:, :, 0, 1:, :2], basis),
+                               rtol=1e-4, atol=1e-5)
+    # Only the ego's x, y future enter (not the current state, the heading or the neighbours); a constant offset of
+    # the whole plan is the first component alone.
+    moved = x0.copy()
+    moved[:, :, 1:] += 1.0
+    moved[:, :, :, 0] += 1.0
+    moved[..., 2:] += 1.0
+    np.testing.assert_allclose(np.asarray(grpo.trajectory_coordinates(config)(jnp.asarray(moved))), coords, atol=1e-5)
+    shifted = x0.copy()
+    shifted[:, :, 0, 1:, 0] += 2.0
+    delta = np.asarray(grpo.trajectory_coordinates(config)(jnp.asarray(shifted))) - coords
+    np.testing.assert_allclose(delta[..., 0], 2.0 * np.sqrt(f), rtol=1e-4)
+    np.testing.assert_allclose(delta[..., 1:], 0.0, atol=1e-4)
+    waypoints = config.copy_and_resolve_references()
+    waypoints.grpo.trajectory_basis = "waypoints"
+    assert grpo.trajectory_coordinates(waypoints)(jnp.asarray(x0)).shape == (3, 2, f * 4)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -164,8 +207,9 @@ def test_only_the_head_changes_and_the_ratio_moves_off_policy(setup):
     config, params, step, batch = setup
     state = grpo.init_grpo_state(config, params, STRATEGY, jax.random.key(1))
     before = host({"params": state["params"], "ema_params": state["ema_params"]})
-    head_size = network.count_params(state["params"]["decoder"]["heads"][STRATEGY])
-    assert sum(a.size for a in masking.opt_state_arrays(state["opt_state"]) if a.ndim) == 2 * head_size
+    moments = 2 if config.grpo.optimizer == "adamw" else 0  # Adam's mu and nu; SGD keeps no state
+    head_size = moments * network.count_params(state["params"]["decoder"]["heads"][STRATEGY])
+    assert sum(a.size for a in masking.opt_state_arrays(state["opt_state"]) if a.ndim) == head_size
     for _ in range(3):  # within one epoch: pi_old stays the initial head
         state, metrics = step(state, batch)
     after = host({"params": state["params"], "ema_params": state["ema_params"]})
@@ -176,7 +220,7 @@ def test_only_the_head_changes_and_the_ratio_moves_off_policy(setup):
                 assert not np.array_equal(old[path], new[path]), (which, path)
             else:
                 assert np.array_equal(old[path].view(np.uint32), new[path].view(np.uint32)), (which, path)
-    assert sum(a.size for a in masking.opt_state_arrays(state["opt_state"]) if a.ndim) == 2 * head_size
+    assert sum(a.size for a in masking.opt_state_arrays(state["opt_state"]) if a.ndim) == head_size
     assert int(state["step"]) == 3
     assert max(abs(float(metrics["ratio_min"]) - 1.0), abs(float(metrics["ratio_max"]) - 1.0)) > 1e-4
     state = grpo.sync_old_policy(state, STRATEGY)

@@ -3,7 +3,10 @@
 ``python -m experiments.grpo --config=experiments/configs/grpo_tiny.py --init=runs/tiny_heads --workdir=runs/tiny_grpo``
 
 The model, data layout and diffusion settings are read from ``--init`` (a ``tiny`` pre-training after
-``experiments.transfer_heads``), so this file holds only the GRPO, loop and evaluation settings.
+``experiments.transfer_heads``), so this file holds only the GRPO, loop and evaluation settings. The GRPO recipe
+below is the one that moved the heads the way their rewards ask on a trained tiny init; the library defaults
+(``rl.config.grpo_config``: per-waypoint fit, Adam, DDPM-eta rollouts, 5-step policy epochs) made every head
+faster and jerkier whatever its reward. BUILD_NOTES "GRPO experiment" has the runs behind each choice.
 """
 
 from experiments.configs.common import grpo_experiment_config
@@ -15,17 +18,28 @@ def get_config():
     g = c.grpo
     g.group_size = 8
     g.mc_samples = 4
-    # learning_rate: the default 1e-5. On a half-trained tiny init, 1e-4 made every head faster and jerkier whatever
-    # its reward (BUILD_NOTES, GRPO experiment), i.e. the update was dominated by reward-independent drift.
+    # Rollouts with deterministic DDIM steps: the group's diversity comes from the initial noise only, as in the
+    # deterministic planner that is evaluated (eta = 1 adds per-step noise whose wiggles dominate jerk rewards).
+    g.eta = 0.0
+    # Eq. 12's Gaussian in the 8 slowest DCT components of x(t), y(t) instead of 320 per-waypoint values, and the
+    # gradient through the last (denoise-to-zero) sampler step only: the update's effect on the plan stays smooth.
+    g.trajectory_basis = "dct"
+    g.trajectory_basis_size = 8
+    g.mc_resim_steps = 1
+    # Plain gradient steps (Adam's per-coordinate normalisation turns the weak, noisy coordinates of the head's
+    # gradient into full-size steps), and pi_old <- pi_theta after every step: the fitted sigma_MC is ~0.4 m, so
+    # after a few steps the clipped ratio saturates (kl_old 5-35 nats) and carries no signal.
+    g.optimizer = "sgd"
+    g.learning_rate = 3e-3
+    g.steps_per_epoch = 1
     g.ema_decay = 0.9  # a 10-step horizon for a 40-step run (0.999 would leave the EMA head at the init)
-    g.steps_per_epoch = 5  # pi_old <- pi_theta every 5 steps (a pass over the 1,900 scenes would be 475)
     t = c.train
     t.batch_size = 4
     t.num_steps = 40  # per strategy
     t.log_every = 5
     t.checkpoint_every = 20
     e = c.eval
-    e.num_scenes = 32
+    e.num_scenes = 96  # one scene is ~1 point of the collision / off-road rates
     e.batch_size = 16
     e.sde_samples = 4
     return c

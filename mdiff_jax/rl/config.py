@@ -13,6 +13,8 @@ import ml_collections
 from mdiff_jax.rl.rewards import RewardSettings
 
 RATIO_TYPES = ("trajectory_gaussian", "per_step")
+OPTIMIZERS = ("adamw", "sgd")
+TRAJECTORY_BASES = ("waypoints", "dct")
 
 # Constraint terms shared by every strategy in both designs.
 _SAFETY = {"collision": -10.0, "off_road": -5.0, "speeding": -2.0}
@@ -63,6 +65,8 @@ def grpo_config() -> ml_collections.ConfigDict:
     # (exact); k > 0 = only the last k steps, restarted from the old rollout's state with the same noise
     # (truncated backprop as DRaFT-K / AlignProp; exact at theta = theta_old, k x cheaper).
     c.mc_resim_steps = 0
+    c.trajectory_basis = "waypoints"  # coordinates of the Gaussian fit: 'waypoints' (F x 4) | 'dct' (x, y components)
+    c.trajectory_basis_size = 8  # DCT components per axis for trajectory_basis='dct'
     c.ratio = "trajectory_gaussian"  # 'trajectory_gaussian' (paper, Eq. 11-12) | 'per_step' (DDPO / Flow-GRPO)
     c.log_prob_reduction = "sum"  # 'sum' (true log-likelihood) | 'mean' over the ego future dims; size clip_eps to it
     c.clip_eps = 0.2  # PPO clip of the ratio (Eq. 10)
@@ -71,7 +75,8 @@ def grpo_config() -> ml_collections.ConfigDict:
     c.adv_eps = 1e-4  # A = (r - mean) / (std + eps) (Eq. 8)
     c.adv_clip = 5.0  # |A| <= adv_clip (Flow-GRPO, DanceGRPO)
     c.degenerate_std = 1e-6  # a group with std <= degenerate_std * (1 + |mean|) gets A = 0 exactly
-    c.learning_rate = 1e-5  # head-only Adam step (tier4 GRPO default)
+    c.optimizer = "adamw"  # 'adamw' | 'sgd' (both after the global-norm clip)
+    c.learning_rate = 1e-5  # head-only step size (1e-5: the tier4 GRPO default for Adam)
     c.weight_decay = 0.0
     c.grad_clip_norm = 1.0  # global norm over the trained head only
     c.ema_decay = 0.999  # EMA of the head after every step (pre-training's value)
@@ -100,6 +105,12 @@ def validate_grpo_config(g: ml_collections.ConfigDict) -> None:
     """
     if int(g.group_size) < 2:
         raise ValueError(f"grpo.group_size must be >= 2 (group statistics), got {g.group_size}")
+    if g.optimizer not in OPTIMIZERS:
+        raise ValueError(f"grpo.optimizer must be one of {OPTIMIZERS}, got {g.optimizer!r}")
+    if g.trajectory_basis not in TRAJECTORY_BASES:
+        raise ValueError(f"grpo.trajectory_basis must be one of {TRAJECTORY_BASES}, got {g.trajectory_basis!r}")
+    if g.trajectory_basis == "dct" and int(g.trajectory_basis_size) < 1:
+        raise ValueError(f"grpo.trajectory_basis_size must be >= 1, got {g.trajectory_basis_size}")
     if g.ratio not in RATIO_TYPES:
         raise ValueError(f"grpo.ratio must be one of {RATIO_TYPES}, got {g.ratio!r}")
     if g.ratio == "trajectory_gaussian" and not 2 <= int(g.mc_samples) <= int(g.group_size):

@@ -222,10 +222,39 @@ def _make_rollout(config) -> Callable:
     return rollout
 
 
-def _ego_future(x0: Array) -> Array:
-    """[..., B, P, 1 + F, 4] normalised -> [..., B, F * 4]: the ego's future, the dims of the Gaussian fit."""
-    ego = x0[..., 0, 1:, :]
-    return ego.reshape(ego.shape[:-2] + (-1,))
+def dct_basis(length: int, size: int) -> Array:
+    """[length, size] orthonormal DCT-II basis: the ``size`` slowest cosines over ``length`` waypoints."""
+    n = jnp.arange(length, dtype=jnp.float32)[:, None] + 0.5
+    k = jnp.arange(size, dtype=jnp.float32)[None, :]
+    basis = jnp.cos(jnp.pi * n * k / length) * jnp.sqrt(2.0 / length)
+    return basis.at[:, 0].multiply(jnp.sqrt(0.5))
+
+
+def trajectory_coordinates(config) -> Callable[[Array], Array]:
+    """``coords(x0 [..., B, P, 1 + F, 4]) -> [..., B, D]``: the coordinates of the ego future the Gaussian of Eq. 12
+    is fitted in (``config.grpo.trajectory_basis``).
+
+    ``'waypoints'``: every normalised value of the future (D = F x 4), the literal reading. ``'dct'``: the
+    ``trajectory_basis_size`` slowest DCT components of x(t) and y(t) (D = 2 x size). With a handful of Monte Carlo
+    samples a per-waypoint fit is dominated by independent per-dimension noise, and its score (x - mu) / sigma^2,
+    which the update follows, is as rough along time as that noise; in a smooth basis the score, and with plain
+    gradient steps the change of the head's output, stays in the span of smooth trajectories (BUILD_NOTES, GRPO).
+    """
+    g = config.grpo
+    future_len = int(config.data.future_len)
+    if str(g.trajectory_basis) == "waypoints":
+        def coords(x0):
+            ego = x0[..., 0, 1:, :]
+            return ego.reshape(ego.shape[:-2] + (-1,))
+        return coords
+    basis = dct_basis(future_len, int(g.trajectory_basis_size))
+
+    def coords(x0):
+        xy = x0[..., 0, 1:, :2]  # [..., B, F, 2]
+        c = jnp.einsum("...fc,fk->...ck", xy, basis)
+        return c.reshape(c.shape[:-2] + (-1,))
+
+    return coords
 
 
 def ego_plans(x0: Array) -> Array:
@@ -289,10 +318,11 @@ def make_group_sampler(config) -> Callable:
 def make_grpo_optimizer(config, params, strategy: str) -> optax.GradientTransformation:
     """Head-only clip + AdamW (``config.grpo``) inside :func:`masking.make_head_optimizer`."""
     g = config.grpo
-    inner = optax.chain(
-        optax.clip_by_global_norm(float(g.grad_clip_norm)),
-        optax.adamw(float(g.learning_rate), weight_decay=float(g.weight_decay)),
-    )
+    if g.optimizer == "adamw":
+        step = optax.adamw(float(g.learning_rate), weight_decay=float(g.weight_decay))
+    else:
+        step = optax.chain(optax.add_decayed_weights(float(g.weight_decay)), optax.sgd(float(g.learning_rate)))
+    inner = optax.chain(optax.clip_by_global_norm(float(g.grad_clip_norm)), step)
     return masking.make_head_optimizer(inner, params, strategy)
 
 
@@ -374,7 +404,8 @@ def _trajectory_gaussian_loss(config, rollout, sampler, old: Rollout, keys, adv,
     g = config.grpo
     s, floor, reduction = int(g.mc_samples), float(g.sigma_floor), str(g.log_prob_reduction)
     beta, eps = float(g.kl_beta), float(g.clip_eps)
-    tau_old = _ego_future(old.x0)  # [G, B, D], constants
+    coords = trajectory_coordinates(config)
+    tau_old = coords(old.x0)  # [G, B, D], constants
     mu_old, sigma_old = gaussian_fit(tau_old[:s], floor)
     logp_old = diag_gaussian_log_prob(tau_old, mu_old, sigma_old, reduction)
 
@@ -383,7 +414,7 @@ def _trajectory_gaussian_loss(config, rollout, sampler, old: Rollout, keys, adv,
             tau = _sample_members(rollout, sampler, head, keys[:s]).x0
         else:  # the last K - split steps from the old chains' states, same noise
             tau = _sample_members(rollout, sampler, head, keys[:s], x_start=old.x_split, start=split).x0
-        return gaussian_fit(_ego_future(tau), floor)
+        return gaussian_fit(coords(tau), floor)
 
     if beta > 0:
         mu_ref, sigma_ref = jax.lax.stop_gradient(mc_fit(ref_head))
