@@ -36,6 +36,9 @@ _WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train", "sim", "grpo"], "wha
 _SIM_STEPS = flags.DEFINE_integer("sim_steps", 149, "sim: rollout length in 0.1 s steps")
 _REPEATS = flags.DEFINE_integer("repeats", 30, "timed calls (the median is reported)")
 _BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32, sim: 16, grpo: 8)")
+_GRPO_CONFIG = flags.DEFINE_string(
+    "grpo_config", "experiments/configs/grpo_tiny.py", "grpo: the GRPO experiment config whose `grpo` block is "
+    "timed (the group size stays the benchmark's 16); empty: the library defaults (rl.config.grpo_config)")
 
 
 def dense_scene(config, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -134,11 +137,16 @@ def benchmark_sim(config, repeats: int, batch: int = 16, num_steps: int = 149) -
     return {"what": "sim", "num_steps": num_steps, "plan_interval": 1, **result}
 
 
-def benchmark_grpo(config, repeats: int, batch: int = 8) -> dict:
+def benchmark_grpo(config, repeats: int, batch: int = 8, grpo_config: str | None = None,
+                   group_size: int = 16) -> dict:
     from mdiff_jax.rl import grpo
     from mdiff_jax.rl.config import with_grpo
+    from mdiff_jax.training.run_dir import load_config_file
 
     config = with_grpo(config)
+    if grpo_config:
+        config.grpo = load_config_file(grpo_config).grpo
+    config.grpo.group_size = group_size
     if len(config.model.strategies) == 1:
         config.model.strategies = DEFAULT_STRATEGIES
     params = network.random_params(config)
@@ -146,6 +154,7 @@ def benchmark_grpo(config, repeats: int, batch: int = 8) -> dict:
     result = grpo.benchmark(config, config.model.strategies[1], params, scenes, repeats=repeats)
     return {"what": "grpo", "batch": batch, "group_size": int(config.grpo.group_size), "ratio": config.grpo.ratio,
             "mc_samples": int(config.grpo.mc_samples), "mc_resim_steps": int(config.grpo.mc_resim_steps),
+            "eta": float(config.grpo.eta), "trajectory_basis": config.grpo.trajectory_basis,
             "grpo_step_ms": result["grpo_step_ms"], "sampling_ms": result["sampling_ms"],
             "grpo_over_sampling": result["step_over_sampling"],
             "grpo_over_sequential_sampling": result["step_over_sequential_sampling"]}
@@ -159,7 +168,7 @@ def main(argv):
     elif _WHAT.value == "train":
         result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
     elif _WHAT.value == "grpo":
-        result = benchmark_grpo(config, min(_REPEATS.value, 7), _BATCH.value or 8)
+        result = benchmark_grpo(config, min(_REPEATS.value, 7), _BATCH.value or 8, _GRPO_CONFIG.value)
     else:
         result = benchmark_sim(config, _REPEATS.value, _BATCH.value or 16, _SIM_STEPS.value)
     result["device"] = jax.devices()[0].device_kind

@@ -30,7 +30,7 @@ def get_config():
     # gradient into full-size steps), and pi_old <- pi_theta after every step: the fitted sigma_MC is ~0.4 m, so
     # after a few steps the clipped ratio saturates (kl_old 5-35 nats) and carries no signal.
     g.optimizer = "sgd"
-    g.learning_rate = 3e-3
+    g.learning_rate = 1e-3  # 3e-3 shifted speed twice as far but cost 3-7 points of collision / off-road rate
     g.steps_per_epoch = 1
     g.ema_decay = 0.9  # a 10-step horizon for a 40-step run (0.999 would leave the EMA head at the init)
     t = c.train
@@ -39,7 +39,7 @@ def get_config():
     t.log_every = 5
     t.checkpoint_every = 20
     e = c.eval
-    e.num_scenes = 96  # one scene is ~1 point of the collision / off-road rates
+    e.num_scenes = 100  # every held-out scene of tiny; one scene is 1 point of the collision / off-road rates
     e.batch_size = 16
     e.sde_samples = 4
     return c
