@@ -86,6 +86,35 @@ def test_truncated_file_is_named(tmp_path, small_cfg):
     assert "cut.npz" in str(info.value)
 
 
+def test_concurrent_reads_equal_sequential_ones(tmp_path, small_cfg):
+    """The loader reads scenes from a thread pool; np.load's header parse (compile()) is not thread-safe on CPython
+    3.11, so ``load_scene`` serialises it. Many threads at once must read exactly what one thread reads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths = []
+    for i in range(6):
+        paths.append(tmp_path / f"s{i}.npz")
+        io.save_scene(paths[-1], random_scene(np.random.default_rng(i), small_cfg), small_cfg)
+    sequential = [io.load_scene(p, small_cfg) for p in paths]
+    with ThreadPoolExecutor(8) as pool:
+        concurrent = list(pool.map(lambda p: io.load_scene(p, small_cfg), paths * 20))
+    for i, scene in enumerate(concurrent):
+        for k, v in sequential[i % len(paths)].items():
+            np.testing.assert_array_equal(scene[k], v)
+
+
+def test_corrupt_member_is_named(tmp_path, small_cfg):
+    path = tmp_path / "flipped.npz"
+    io.save_scene(path, random_scene(np.random.default_rng(4), small_cfg), small_cfg)
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 3
+    data[middle:middle + 64] = bytes(64)  # inside a deflated member: a zlib / CRC error, not a missing key
+    path.write_bytes(bytes(data))
+    with pytest.raises(SceneFileError, match="unreadable npz") as info:
+        io.load_scene(path, small_cfg)
+    assert "flipped.npz" in str(info.value)
+
+
 def test_missing_file(tmp_path, small_cfg):
     with pytest.raises(SceneFileError, match="no such file"):
         io.load_scene(tmp_path / "nope.npz", small_cfg)

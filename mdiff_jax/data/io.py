@@ -10,6 +10,7 @@ import io
 import os
 import struct
 import tempfile
+import threading
 import zipfile
 import zlib
 from collections.abc import Iterable, Mapping
@@ -53,6 +54,19 @@ def validate_scene(scene: Mapping[str, np.ndarray], data_config, path="<memory>"
         check_field(path, key, np.asarray(scene[key]), spec[key])
 
 
+# np.load parses each .npy header with ast.literal_eval, i.e. compile(), which CPython 3.11 does not make safe to run
+# from several threads at once: the loader's reader threads crashed a pre-training run with "SystemError: AST
+# constructor recursion depth mismatch". Members are inflated outside the lock (zlib releases the GIL) and only the
+# header parse and the copy into an array are serialised.
+_NPY_PARSE_LOCK = threading.Lock()
+
+
+def _read_member(npz, key: str) -> np.ndarray:
+    raw = npz.zip.read(f"{key}.npy")
+    with _NPY_PARSE_LOCK:
+        return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+
+
 def load_scene(path, data_config, keys: Iterable[str] = SCENE_KEYS, extra_prefixes: tuple[str, ...] = ()) -> dict:
     """Reads and validates one scene npz.
 
@@ -76,10 +90,10 @@ def load_scene(path, data_config, keys: Iterable[str] = SCENE_KEYS, extra_prefix
             names = set(npz.files)
             wanted = [k for k in keys if k in names]
             wanted += [k for k in sorted(names) if extra_prefixes and k.startswith(extra_prefixes) and k not in keys]
-            scene = {k: npz[k] for k in wanted}
+            scene = {k: _read_member(npz, k) for k in wanted}
     except FileNotFoundError:
         raise SceneFileError(path, "no such file") from None
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as e:
         raise SceneFileError(path, f"unreadable npz ({type(e).__name__}: {e})") from e
     validate_scene(scene, data_config, path, keys)
     return scene
