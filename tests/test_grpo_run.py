@@ -150,6 +150,32 @@ def test_resume_mid_strategy_does_not_rerun_finished_ones(runs, tmp_path):
     assert (work / "metrics.jsonl").read_text().splitlines() == after
 
 
+def test_a_larger_num_steps_extends_the_run(runs, tmp_path):
+    """``run_grpo`` again with more steps continues the checkpoint's strategy as one longer run (Table 3's epochs)."""
+    work = tmp_path / "cons"
+    shorter = _grpo_config("conservative")
+    shorter.train.num_steps = 2
+    first = run_grpo(shorter, runs["heads"], work)
+    assert first["steps"] == 2 and first["strategies"]["conservative"]["steps"] == 2
+    longer = run_grpo(_grpo_config("conservative"), runs["heads"], work)  # 3 steps
+    assert longer["resumed_from_step"] == 2 and longer["steps"] == 3 and longer["after"] != first["after"]
+    assert [json.loads(line)["strategy_step"] for line in (work / "metrics.jsonl").read_text().splitlines()] == [
+        1, 2, 3]
+    # Bitwise the head of an uninterrupted 3-step run (conservative after aggressive in the module's run).
+    _, extended = run_dir.load_params(work, ema=False)
+    _, both = run_dir.load_params(runs["grpo"], ema=False)
+    assert checkpoint.tree_sha256(extended["decoder"]["heads"]["conservative"]) == checkpoint.tree_sha256(
+        both["decoder"]["heads"]["conservative"])
+
+    # Only the checkpoint's strategy can be extended: the earlier ones' optimizer and old head are gone.
+    copy = tmp_path / "both"
+    shutil.copytree(runs["grpo"], copy)
+    more = _grpo_config(",".join(TRAINED))
+    more.train.num_steps = 4
+    with pytest.raises(ValueError, match="'aggressive' finished at 3 steps.*can extend only the last strategy"):
+        run_grpo(more, runs["heads"], copy)
+
+
 def test_refusals_name_the_problem(runs, tmp_path):
     with pytest.raises(ValueError, match=r"'sporty' is not a head of the init run.*aggressive"):
         run_grpo(_grpo_config("aggressive,sporty"), runs["heads"], tmp_path / "a")

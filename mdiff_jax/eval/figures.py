@@ -6,6 +6,9 @@
   paper's Fig. 4, two stacked panels), from :func:`strategy_profiles`, which uses the reward module's finite
   differences (:func:`mdiff_jax.rl.rewards.kinematics`, also behind the open-loop Table 1), so a figure, a reward and
   a table column measure the same speed and acceleration.
+* :func:`save_tradeoff_plot`: the reward-design trade-off of the paper's Table 3: the change of a head's mean speed
+  against its closed-loop score, one line per reward design, points labelled by GRPO epoch (from the table's
+  numbers, no model).
 * :func:`save_rollout_filmstrip` / :func:`save_rollout_gif`: a closed-loop episode (:func:`simulate`,
   :func:`mdiff_jax.sim.rollout.make_rollout` with the model planning every step) as k frames or an animated GIF: the
   simulator's map, agents, the ego box, its driven path and the logged expert path.
@@ -213,6 +216,43 @@ def save_profiles_plot(result: Mapping[str, Mapping[str, np.ndarray]], path, dt:
     scenes = f"{count} scene{'s' if count != 1 else ''}"
     suffix = ", mean +- 1 std" if count > 1 else ""
     ax_v.set_title(title or f"Speed and acceleration profiles ({scenes}{suffix})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The reward-design trade-off (paper Table 3).
+
+DESIGN_COLORS = {"explicit": "#d62728", "implicit": "#1f77b4"}
+
+
+def save_tradeoff_plot(table3: Mapping[str, Mapping[str, Mapping[str, float]]], path,
+                       title: str | None = None) -> None:
+    """Behaviour shift (mean speed minus the first epoch's, m/s) against the closed-loop score, one line per reward
+    design, each point labelled with its GRPO epoch.
+
+    Args:
+      table3: ``{design: {"<epoch>": {"avg_speed", "score"}}}`` (``results.json``'s ``table3``).
+      path: the image file.
+      title: default ``"Reward design trade-off"``.
+    """
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
+    for k, (design, points) in enumerate(table3.items()):
+        epochs = sorted(points, key=int)
+        shift = np.array([points[e]["avg_speed"] - points[epochs[0]]["avg_speed"] for e in epochs])
+        score = np.array([points[e]["score"] for e in epochs])
+        color = DESIGN_COLORS.get(design, _EXTRA_COLORS[k % len(_EXTRA_COLORS)])
+        ax.plot(shift, score, "-o", color=color, lw=1.6, ms=5, label=design)
+        for e, x, y in zip(epochs, shift, score):
+            ax.annotate(f"{e}", (x, y), textcoords="offset points", xytext=(4, 4 - 12 * k), fontsize=8,
+                        color=color)  # one label row per design: coinciding points stay readable
+    ax.axvline(0.0, color="#9e9e9e", lw=0.6)
+    ax.set_xlabel("behaviour shift: mean speed - epoch 0's (m/s)")
+    ax.set_ylabel("closed-loop score")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.legend(title="reward design (points: epoch)", fontsize=8, title_fontsize=8)
+    ax.set_title(title or "Reward design trade-off", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

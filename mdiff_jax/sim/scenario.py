@@ -71,10 +71,15 @@ def load_dir(data_dir, num: int | None = None) -> tuple[list[dict], list[str]]:
     paths = sorted(str(p) for p in Path(data_dir).glob("*.npz"))[:num]
     if not paths:
         raise FileNotFoundError(f"no .npz scene files in {data_dir}")
+    return load_files(paths), paths
+
+
+def load_files(paths: Iterable) -> list[dict]:
+    """The raw scene dicts of scene npz files (validated: the sim_ keys a rollout needs)."""
     scenes = []
     for p in paths:
         with np.load(p, allow_pickle=False) as z:
             scene = {k: z[k] for k in z.files if z[k].dtype.kind != "U"}
         validate(scene, p)
         scenes.append(scene)
-    return scenes, paths
+    return scenes

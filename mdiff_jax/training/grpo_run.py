@@ -29,9 +29,10 @@ saved structure does not depend on which strategy is in progress.
 
 Resume: a workdir with checkpoints continues from the latest readable one; a strategy with its results file whose
 training the checkpoint covers is not rerun; the strategy in progress continues from its step, data position, old
-head and optimizer state, bit for bit as an uninterrupted run. Each strategy's randomness is
-``fold_in(key(seed), strategy id)`` and its data order starts at the first batch, so a head's result does not depend
-on which other heads the run trains, nor in which order.
+head and optimizer state, bit for bit as an uninterrupted run. A larger ``train.num_steps`` extends the checkpoint's
+strategy the same way (``run_grpo`` again with more steps = one longer run; the strategies before it cannot be
+extended). Each strategy's randomness is ``fold_in(key(seed), strategy id)`` and its data order starts at the first
+batch, so a head's result does not depend on which other heads the run trains, nor in which order.
 """
 
 from __future__ import annotations
@@ -229,8 +230,16 @@ def _result_path(workdir: Path, strategy: str) -> Path:
     return workdir / RESULTS_DIR / f"{strategy}.json"
 
 
-def _finished(workdir: Path, strategies, saved: dict | None) -> dict:
-    """{strategy: result} of the strategies whose results exist and whose training ``saved`` covers."""
+def _finished(workdir: Path, strategies, saved: dict | None, num_steps: int) -> dict:
+    """{strategy: result} of the strategies whose results exist and whose training ``saved`` covers.
+
+    A result of fewer than ``num_steps`` steps is not finished when it is the checkpoint's strategy: its training is
+    extended (the run was made with a smaller ``train.num_steps``).
+
+    Raises:
+        ValueError: a strategy trained before the checkpoint's one has fewer than ``num_steps`` steps (its optimizer,
+            old head and PRNG key are gone, so only the checkpoint's strategy can be extended).
+    """
     done = {}
     index = -1 if saved is None else int(saved["grpo"]["strategy"])
     step = 0 if saved is None else int(saved["grpo"]["step"])
@@ -239,7 +248,12 @@ def _finished(workdir: Path, strategies, saved: dict | None) -> dict:
             result = json.loads(_result_path(workdir, name).read_text())
         except (OSError, json.JSONDecodeError):
             continue
-        if i < index or (i == index and step >= int(result.get("steps", 0))):
+        steps = int(result.get("steps", 0))
+        if i < index and steps < num_steps:
+            raise ValueError(f"{workdir}: strategy {name!r} finished at {steps} steps, before "
+                             f"{strategies[index]!r}; train.num_steps={num_steps} can extend only the last strategy "
+                             "of a run: use a new --workdir")
+        if i < index or (i == index and step >= steps >= num_steps):
             done[name] = result
     return done
 
@@ -345,7 +359,7 @@ def run_grpo(config, init_workdir, workdir) -> dict:
         start_step = 0
         metrics_log.truncate_after(0)  # lines of a run killed before its first checkpoint
     current = int(saved["grpo"]["strategy"])
-    results = _finished(workdir, strategies, restored[0] if restored else None)
+    results = _finished(workdir, strategies, restored[0] if restored else None, int(t.num_steps))
     remaining = sum(int(t.num_steps) - (int(saved["grpo"]["step"]) if i == current else 0)
                     for i, s in enumerate(strategies) if s not in results)
     progress = Progress(start_step + max(remaining, 0), start_step, int(t.batch_size))

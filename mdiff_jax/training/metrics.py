@@ -23,11 +23,12 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def write_json_atomic(path, obj: Any) -> None:
-    """Writes JSON to ``path`` via a temporary file and a rename, so readers never see half a file."""
+def write_json_atomic(path, obj: Any, sort_keys: bool = True) -> None:
+    """Writes JSON to ``path`` via a temporary file and a rename, so readers never see half a file (keys sorted
+    unless ``sort_keys`` is False: then in the dicts' order)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=True) + "\n")
+    tmp.write_text(json.dumps(_jsonable(obj), indent=2, sort_keys=sort_keys) + "\n")
     os.replace(tmp, path)
 
 

@@ -1,0 +1,55 @@
+"""The paper's experiments at CPU scale (``experiments.reproduce``): Tables 1-3 and the figures on synthetic scenes.
+
+    python -m experiments.reproduce --config=experiments/configs/repro_cpu.py --workdir=runs/repro [--quick]
+
+The shared settings are top-level fields; the sizes are in two blocks of the same shape, ``full`` (about 3 hours on
+2 CPU cores) and ``quick`` (``--quick``: a pipeline check in about 20 minutes). Override a size in the block the run
+uses, e.g. ``--config.quick.table2.num_scenarios=4``. The pre-training and GRPO hyper-parameters are those of
+``pretrain_config`` and ``grpo_config`` (``tiny`` and ``grpo_tiny``); a block's ``pretrain`` / ``grpo`` entries are
+overrides of those files' fields (a field they do not have is an error).
+"""
+
+import ml_collections
+
+
+def _profile(*, pretrain: dict, grpo: dict, table1: dict, table2: dict, table3: dict,
+             figures: dict) -> ml_collections.ConfigDict:
+    return ml_collections.ConfigDict({"pretrain": pretrain, "grpo": grpo, "table1": table1, "table2": table2,
+                                      "table3": table3, "figures": figures})
+
+
+def get_config():
+    c = ml_collections.ConfigDict()
+    c.pretrain_config = "experiments/configs/tiny.py"  # stage a: the single-head model, data and training
+    c.grpo_config = "experiments/configs/grpo_tiny.py"  # stages c and f: the GRPO hyper-parameters
+    c.strategies = ("base", "aggressive", "conservative", "comfortable")  # stage b: the heads, in strategy-id order
+    c.trained = ("aggressive", "conservative", "comfortable")  # stage c: GRPO'd one after another (explicit rewards)
+    c.table3_strategy = "conservative"  # the paper's Table 3 head (its average speed goes down with training)
+    c.table3_designs = ("explicit", "implicit")  # grpo.rewards.design of the two Table 3 runs
+    c.seed = 0  # planner noise of the evaluations
+    # Sizes. table1.num_scenes / table3.num_scenes: open-loop held-out scenes (paper: 2,000 and 500); table2 /
+    # table3 num_scenarios: closed-loop scenarios (paper: nuPlan val14 and 100). num_steps: simulated 0.1 s steps
+    # (149 = 15 s); plan_interval 5: a new plan every 0.5 s (the paper's planning cycle). table3.epochs: GRPO policy
+    # epochs of grpo.steps_per_epoch steps each (0 = the transferred head); its closed loop is table2's (non-reactive,
+    # num_steps, plan_interval, batch_size).
+    c.full = _profile(
+        pretrain={"data": {"num_eval": 500}},  # tiny's 2,000 scenes and 2,000 steps; 500 held out (Table 3's 500)
+        grpo={},  # grpo_tiny as it is: 40 steps per strategy
+        table1={"num_scenes": 500, "batch_size": 16},
+        table2={"num_scenarios": 100, "num_steps": 149, "plan_interval": 5, "batch_size": 20,
+                "modes": ("nonreactive", "reactive")},
+        table3={"epochs": (0, 3, 5, 10, 15, 20), "num_scenes": 500, "num_scenarios": 100},
+        figures={"profile_scenes": 64},
+    )
+    # quick: the README's tiny pre-training as it is (about 10 of the 20 minutes: a shorter one leaves a model whose
+    # heads GRPO cannot separate), grpo_tiny's 40 steps per head, and small evaluation sets.
+    c.quick = _profile(
+        pretrain={},
+        grpo={"eval": {"sde_samples": 0}},
+        table1={"num_scenes": 100, "batch_size": 20},
+        table2={"num_scenarios": 8, "num_steps": 80, "plan_interval": 5, "batch_size": 8,
+                "modes": ("nonreactive", "reactive")},
+        table3={"epochs": (0, 5, 10, 20), "num_scenes": 100, "num_scenarios": 8},
+        figures={"profile_scenes": 16},
+    )
+    return c

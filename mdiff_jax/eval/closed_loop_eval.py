@@ -1,0 +1,164 @@
+"""Closed-loop evaluation of every strategy head and the baselines on a scenario set (the paper's Table 2).
+
+Each planner drives every scenario (:func:`mdiff_jax.sim.rollout.make_rollout`: log-replay or IDM agents) and each
+episode is scored with the nuPlan metrics (:mod:`mdiff_jax.eval.closed_loop`). :func:`evaluate_closed_loop` returns
+one row per head plus the ``log_replay`` and ``constant_velocity`` baselines; :func:`markdown_table` renders it.
+Used by ``experiments.evaluate --mode=closed_loop`` and ``experiments.reproduce``.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mdiff_jax.eval import closed_loop
+from mdiff_jax.sim import rollout, scenario
+
+COLUMNS = ("score", "no_collision", "drivable", "direction", "progress", "ttc", "speed_limit", "comfort", "mean_speed")
+BASELINES = (("log_replay", rollout.log_replay_planner), ("constant_velocity", rollout.constant_velocity_planner))
+_MODEL_ROLLOUTS: dict[tuple, tuple] = {}
+
+
+def load_scenarios(source, num: int | None = None) -> tuple[list[dict], list[str]]:
+    """The scenario pytrees of the first ``num`` scene files of ``source`` and their paths: a directory (its npz
+    files, sorted) or a sequence of files (in that order).
+
+    Raises:
+        FileNotFoundError: no scene files. mdiff_jax.sim.scenario.ScenarioError: a file without the sim_ keys.
+    """
+    if isinstance(source, (str, Path)):
+        raw, paths = scenario.load_dir(source, num)
+    else:
+        paths = [str(p) for p in list(source)[:num]]
+        if not paths:
+            raise FileNotFoundError("no scene files to evaluate")
+        raw = scenario.load_files(paths)
+    return [scenario.from_scene(s) for s in raw], paths
+
+
+def available_steps(scenarios) -> int:
+    """The simulated steps every scenario's log holds after its current step (the most a rollout can take)."""
+    return min(s["ego_state"].shape[0] - int(s["current_index"]) - 1 for s in scenarios)
+
+
+def resolve_num_steps(scenarios, steps: int | None = None) -> int:
+    """``steps``, or by default a 15 s rollout (149 steps) or the logs' length if shorter.
+
+    Raises:
+        ValueError: ``steps`` exceeds what the scenarios' logs hold.
+    """
+    available = available_steps(scenarios)
+    num_steps = min(rollout.NUM_STEPS, available) if steps is None else int(steps)
+    if num_steps > available:
+        raise ValueError(f"steps={num_steps}, but the scenes' sim_ logs hold {available} steps after the current one")
+    return num_steps
+
+
+def model_rollout(config, *, current: int, num_steps: int, plan_interval: int, reactive: bool):
+    """The model's jitted rollout ``fn(params, scn, schedule, rng) -> episodes``.
+
+    The parameters are an argument (not constants of the program), so one compilation serves every head (the
+    strategy id is traced) and every parameter tree of ``config``'s model: cached per config object and settings.
+    """
+    key = (id(config), current, num_steps, plan_interval, reactive)
+    if key not in _MODEL_ROLLOUTS:
+        def fn(params, scn, schedule, rng):
+            return rollout.rollout(rollout.model_planner(params, config), scn, schedule, rng, data_config=config.data,
+                                   current=current, num_steps=num_steps, plan_interval=plan_interval,
+                                   reactive=reactive)
+
+        _MODEL_ROLLOUTS[key] = (config, jax.jit(fn))  # the config is kept so that its id is not reused
+    return _MODEL_ROLLOUTS[key][1]
+
+
+def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive=False, num_steps=rollout.NUM_STEPS,
+                     plan_interval=1, batch=16, seed=0, rollout_fn=None):
+    """Rolls ``planner`` out on every scenario (in batches, the last one padded) and scores it.
+
+    ``rollout_fn``: the planner's jitted rollout for these settings (``rollout.make_rollout``), to score several
+    heads with one compilation (the strategy id is traced); built here when None.
+
+    Returns:
+      (summary over scenarios, per-scenario metric arrays).
+    """
+    current = int(scenarios[0]["current_index"])
+    fn = rollout_fn or rollout.make_rollout(planner, data_config=data_config, current=current, num_steps=num_steps,
+                                            plan_interval=plan_interval, reactive=reactive)
+    schedule = jnp.full((num_steps,), strategy_id, jnp.int32)
+    per = []
+    for start in range(0, len(scenarios), batch):
+        chunk = scenarios[start:start + batch]
+        n = len(chunk)
+        chunk = chunk + [chunk[-1]] * (batch - n) if len(scenarios) > batch else chunk
+        ep = fn(scenario.stack(chunk), schedule, jax.random.key(seed + start))
+        res = jax.device_get(closed_loop.score_batch(ep))
+        per.append({k: np.asarray(v)[:n] for k, v in res.items()})
+    per_scenario = {k: np.concatenate([p[k] for p in per]) for k in per[0]}
+    return closed_loop.summarize(per_scenario), per_scenario
+
+
+def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, num_steps: int | None = None,
+                         plan_interval: int = 1, batch: int = 16, seed: int = 0, baselines: bool = True,
+                         strategies=None, paths=(), log=None) -> dict:
+    """Table 2 on ``scenarios``: the score and its components for each head and (``baselines``) the baselines.
+
+    Args:
+      config, params: the model (every head of ``config.model.strategies``, or only ``strategies``).
+      scenarios: :func:`load_scenarios` output.
+      reactive: IDM agents (CLS-R) instead of log replay (CLS-NR).
+      num_steps: simulated 0.1 s steps (:func:`resolve_num_steps`).
+      plan_interval: model planner call interval in 0.1 s steps (the baselines plan every step).
+      batch, seed: scenarios per rollout batch; planner noise.
+      paths: the scenarios' files (their stems are recorded).
+      log: called as ``log(name, row)`` after each planner.
+
+    Returns:
+      ``{"num_scenarios", "agents", "plan_interval", "num_steps", "scenarios", "strategies": {head: row},
+      "log_replay": row, "constant_velocity": row, "per_scenario_score": {name: [score x 100]}}`` with rows of
+      :data:`COLUMNS`.
+    """
+    from mdiff_jax.model import network
+
+    num_steps = resolve_num_steps(scenarios, num_steps)
+    common = dict(data_config=config.data, reactive=reactive, num_steps=num_steps, batch=batch, seed=seed)
+    keep = lambda s: {k: s[k] for k in COLUMNS}  # noqa: E731
+    result = {"num_scenarios": len(scenarios), "agents": "reactive" if reactive else "nonreactive",
+              "plan_interval": plan_interval, "num_steps": num_steps, "scenarios": [Path(p).stem for p in paths],
+              "strategies": {}, "per_scenario_score": {}}
+    names = network.strategy_names(config) if strategies is None else tuple(strategies)
+    model = rollout.model_planner(params, config)
+    model_fn = functools.partial(model_rollout(config, current=int(scenarios[0]["current_index"]),
+                                               num_steps=num_steps, plan_interval=plan_interval, reactive=reactive),
+                                 params)
+    runs = [(name, model, network.strategy_index(config, name), plan_interval, model_fn) for name in names]
+    runs += [(name, planner, 0, 1, None) for name, planner in (BASELINES if baselines else ())]
+    for name, planner, strategy_id, interval, fn in runs:
+        summary, per = evaluate_planner(planner, scenarios, strategy_id=strategy_id, plan_interval=interval,
+                                        rollout_fn=fn, **common)
+        row = keep(summary)
+        if name in names:
+            result["strategies"][name] = row
+        else:
+            result[name] = row
+        result["per_scenario_score"][name] = [round(100.0 * float(v), 3) for v in per["score"]]
+        if log is not None:
+            log(name, row)
+    return result
+
+
+def markdown_table(result: dict) -> str:
+    """The results as a Markdown table (one row per strategy / baseline)."""
+    rows = dict(result["strategies"])
+    for name, _ in BASELINES:
+        if name in result:
+            rows[name] = result[name]
+    lines = [f"Closed loop ({result['agents']}), {result['num_scenarios']} scenarios; score ×100, metrics 0-1, "
+             "mean speed m/s", "", "| planner | " + " | ".join(COLUMNS) + " |",
+             "|---|" + "---|" * len(COLUMNS)]
+    for name, row in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{row[c]:.2f}" for c in COLUMNS) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,172 @@
+"""The CPU-scale reproduction (``mdiff_jax.training.reproduce_run``, ``experiments.reproduce``) on the micro model:
+the whole pipeline end to end, ``results.json`` / ``results.md``, resume without rerunning completed stages, and the
+refusals (unknown config key, bad workdir, bad override).
+
+One module-scoped run of the micro profile below serves most tests: 1 pre-training step on 8 synthetic scenes, 1
+GRPO step of one head, 2 closed-loop scenarios of 12 steps, Table 3 at epochs 0, 1, 2 of one step (so each design's
+GRPO run is extended once).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import ml_collections
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from experiments.configs.repro_cpu import get_config as repro_config  # noqa: E402
+from mdiff_jax.eval import reproduce  # noqa: E402
+from mdiff_jax.training import reproduce_run  # noqa: E402
+
+MICRO = {
+    "pretrain": {"data": {"num_synthetic": 8, "num_eval": 4}, "train": {"num_steps": 1}},
+    "grpo": {"grpo": {"group_size": 4, "mc_samples": 2, "steps_per_epoch": 1},
+             "train": {"batch_size": 2, "num_steps": 1, "log_every": 1, "checkpoint_every": 1,
+                       "async_checkpoints": False},
+             "eval": {"num_scenes": 2, "batch_size": 2, "sde_samples": 0}},
+    "table1": {"num_scenes": 4, "batch_size": 4},
+    "table2": {"num_scenarios": 2, "num_steps": 12, "plan_interval": 5, "batch_size": 2,
+               "modes": ("nonreactive", "reactive")},
+    "table3": {"epochs": (0, 1, 2), "num_scenes": 2, "num_scenarios": 2},
+    "figures": {"profile_scenes": 2},
+}
+
+
+def micro_config() -> ml_collections.ConfigDict:
+    """``repro_cpu`` with the micro model (plans long enough for the closed loop), the micro sizes as ``full``, and
+    one head trained in stage c (each head costs a GRPO compilation; Table 3 trains its own runs)."""
+    c = repro_config()
+    c.pretrain_config = str(ROOT / "tests" / "configs" / "micro_closed_loop.py")
+    c.trained = ("conservative",)
+    for block, value in MICRO.items():
+        c.full[block] = ml_collections.ConfigDict(value)
+    return c
+
+
+def _mtimes(workdir: Path) -> dict:
+    return {str(p.relative_to(workdir)): p.stat().st_mtime_ns for p in workdir.rglob(reproduce_run.STAGE_FILE)}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """(workdir, results) of one micro reproduction."""
+    workdir = tmp_path_factory.mktemp("repro") / "run"
+    return workdir, reproduce_run.run_reproduction(micro_config(), workdir)
+
+
+def test_results_json_has_the_three_tables(run):
+    workdir, results = run
+    assert json.loads((workdir / "results.json").read_text())["table1"] == results["table1"]
+    heads = list(repro_config().strategies)
+    assert list(results["table1"]) == heads
+    for row in results["table1"].values():
+        assert set(row) == set(reproduce.TABLE1_COLUMNS)
+        assert abs(row["low_speed_pct"] + row["mid_speed_pct"] + row["high_speed_pct"] - 100.0) < 1e-3
+    assert list(results["table2"]) == ["nonreactive", "reactive"]
+    for rows in results["table2"].values():
+        assert list(rows) == heads + ["log_replay", "constant_velocity"]
+        for row in rows.values():
+            assert set(row) == set(reproduce.TABLE2_COLUMNS) and 0.0 <= row["score"] <= 100.0
+    assert list(results["table3"]) == ["explicit", "implicit"]
+    for points in results["table3"].values():
+        assert list(points) == ["0", "1", "2"]
+        assert all(set(p) >= {"avg_speed", "score"} for p in points.values())
+    # Epoch 0 is the transferred head, shared by the designs; each later epoch continues its design's GRPO run.
+    assert results["table3"]["explicit"]["0"] == results["table3"]["implicit"]["0"]
+    for points in results["table3"].values():
+        assert [points[e]["steps"] for e in ("1", "2")] == [1, 2]
+    assert results["table3"]["implicit"]["2"] != results["table3"]["implicit"]["1"]
+    assert [c["claim"] for c in results["orderings"]] == [c["claim"] for c in reproduce.orderings(reproduce.PAPER)]
+    assert all(isinstance(c["holds"], bool) for c in results["orderings"])
+    meta = results["meta"]
+    assert meta["profile"] == "full" and meta["policy_epoch_steps"] == 1 and meta["skipped_stages"] == []
+    assert set(meta["stage_wall_s"]) == set(reproduce_run.STAGES)
+    for name in ("strategies", "profiles", "tradeoff", "tradeoff_paper"):
+        assert Path(meta["figures"][name]).read_bytes().startswith(b"\x89PNG")
+
+
+def test_results_md_has_the_tables_beside_the_paper(run):
+    workdir, results = run
+    text = (workdir / "results.md").read_text()
+    for title in reproduce.TITLES.values():
+        assert f"## {title}" in text
+    assert "| head | source | velocity |" in text and "| conservative | paper | 9.57 |" in text
+    assert "| planner | paper score | score |" in text and "| log_replay | - |" in text
+    assert "| explicit | 20 |" not in text and "| implicit | 2 |" in text  # our epochs, the paper's at the same
+    assert "| explicit | 0 | " in text and "| 5.0160 | " in text
+    for check in results["orderings"]:
+        assert f"- {check['claim']}: **{'holds' if check['holds'] else 'does not hold'}**" in text
+
+
+def test_the_orderings_are_computed():
+    assert all(c["holds"] for c in reproduce.orderings(reproduce.PAPER))  # the paper's numbers have them
+    flipped = json.loads(json.dumps(reproduce.PAPER))
+    flipped["table1"]["comfortable"]["jerk"] = 9.0
+    flipped["table3"]["implicit"]["20"]["avg_speed"] = 1.0
+    holds = {c["claim"]: c["holds"] for c in reproduce.orderings(flipped)}
+    assert [holds[c] for c in holds] == [True, False, False, True]
+
+
+def test_second_invocation_resumes_without_rerunning(run, caplog):
+    workdir, results = run
+    before = _mtimes(workdir)
+    assert len(before) == len(reproduce_run.STAGES)
+    with caplog.at_level("INFO"):
+        again = reproduce_run.run_reproduction(micro_config(), workdir)
+    assert _mtimes(workdir) == before
+    assert again["meta"]["skipped_stages"] == list(reproduce_run.STAGES)
+    assert sum("complete, skipped" in r.getMessage() for r in caplog.records) == len(reproduce_run.STAGES)
+    for key in ("table1", "table2", "table3", "orderings"):
+        assert again[key] == results[key]
+
+
+def test_refusals_name_the_problem(run, tmp_path):
+    workdir, _ = run
+    with pytest.raises(ValueError, match=r"table2\.num_scenarios"):
+        reproduce_run.run_reproduction(_with(micro_config(), "full.table2.num_scenarios", 3), workdir)
+    bad = micro_config()
+    bad.full.pretrain.train.no_such_field = 1
+    with pytest.raises(ValueError, match=r"full\.pretrain\.train\.no_such_field: .*micro_closed_loop\.py has no "
+                                         r"field"):
+        reproduce_run.setup(bad, tmp_path / "a")
+    assert not (tmp_path / "a").exists()
+    with pytest.raises(ValueError, match="'sporty' is not one of the heads"):
+        reproduce_run.setup(_with(micro_config(), "table3_strategy", "sporty"), tmp_path / "b")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(NotADirectoryError, match="is a file"):
+        reproduce_run.setup(micro_config(), tmp_path / "file")
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="refusing to overwrite"):
+        reproduce_run.setup(micro_config(), tmp_path / "foreign")
+
+
+def _with(config, key: str, value):
+    *blocks, field = key.split(".")
+    target = config
+    for block in blocks:
+        target = target[block]
+    target[field] = value
+    return config
+
+
+def _program(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.reproduce", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+
+def test_command_line_errors_are_clear(tmp_path):
+    result = _program("--config=experiments/configs/repro_cpu.py", f"--workdir={tmp_path / 'w'}",
+                      "--config.quick.table2.no_such_key=3", "--quick")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "reproduce: error: unknown config field 'no_such_key' in --config.quick.table2.no_such_key" in result.stderr
+    (tmp_path / "file").write_text("x")
+    result = _program("--config=experiments/configs/repro_cpu.py", f"--workdir={tmp_path / 'file'}", "--quick")
+    assert result.returncode == 1
+    assert "reproduce: error: --workdir=" in result.stderr and "is a file, not a directory" in result.stderr
