@@ -316,7 +316,7 @@ def make_group_sampler(config) -> Callable:
 
 
 def make_grpo_optimizer(config, params, strategy: str) -> optax.GradientTransformation:
-    """Head-only clip + AdamW (``config.grpo``) inside :func:`masking.make_head_optimizer`."""
+    """Head-only clip + AdamW or SGD (``config.grpo.optimizer``) inside :func:`masking.make_head_optimizer`."""
     g = config.grpo
     if g.optimizer == "adamw":
         step = optax.adamw(float(g.learning_rate), weight_decay=float(g.weight_decay))
