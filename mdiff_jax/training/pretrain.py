@@ -194,7 +194,9 @@ def train_and_evaluate(config, workdir) -> dict:
         for step in range(start_step, num_steps):
             batch, position = next(batches)
             state, metrics = train_step(state, batch)
-            state["data_position"] = {"epoch": jnp.int32(position.epoch), "index": jnp.int32(position.index)}
+            # Placed like the rest of the state: an uncommitted scalar here would retrace and recompile the step.
+            state["data_position"] = jax.device_put(
+                {"epoch": jnp.int32(position.epoch), "index": jnp.int32(position.index)}, replicated)
             examples_window += global_batch
             done = step + 1
             if done % config.train.log_every == 0 or done == num_steps:
