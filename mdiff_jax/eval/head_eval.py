@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from mdiff_jax.config_cache import by_config
 from mdiff_jax.data.loader import SceneDataset, read_batch
 from mdiff_jax.eval.open_loop import expert_trajectory, trajectory_statistics
 from mdiff_jax.model import network
@@ -35,8 +36,9 @@ STYLE_COLUMNS = ("reward", "velocity", "acceleration", "jerk", "following_distan
                  "collision_rate", "offroad_rate", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde")
 
 
+@by_config("train", "eval", "strategy")
 def _scene_metrics(config, strategy: str):
-    """``metrics(params, scene, rng) -> {column: [B]}`` for one head, jitted."""
+    """``metrics(params, scene, rng) -> {column: [B]}`` for one head, jitted (one per config contents)."""
     reward_fn = rewards.make_reward_fn(config.grpo.rewards, strategy)
     settings = rewards.RewardSettings.from_config(config.grpo.rewards)
     strategy_id = network.strategy_index(config, strategy)
@@ -58,8 +60,10 @@ def _scene_metrics(config, strategy: str):
     return jax.jit(metrics)
 
 
+@by_config("train", "eval", "strategy")
 def _sde_reward(config, strategy: str, samples: int):
-    """``reward(params, scene, rng) -> [samples, B]``: the strategy's reward of stochastic rollouts, jitted."""
+    """``reward(params, scene, rng) -> [samples, B]``: the strategy's reward of stochastic rollouts, jitted (one per
+    config contents)."""
     sampler_config = ml_collections.ConfigDict(config.to_dict())
     sampler_config.grpo.group_size = samples
     sample_group = grpo.make_group_sampler(sampler_config)

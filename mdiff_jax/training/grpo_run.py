@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from mdiff_jax.config_cache import by_config
 from mdiff_jax.data.loader import BatchIterator, DataPosition, steps_per_epoch
 from mdiff_jax.eval.head_eval import evaluate_head
 from mdiff_jax.model import network
@@ -286,13 +287,17 @@ def _evaluate(config, init_params, params, strategy: str, eval_set, metrics_log:
     return result
 
 
+# An extended run (``run_grpo`` again with a larger ``train.num_steps``) reuses the step it traced before.
+_grpo_step = by_config("train", "eval", "strategy")(grpo.make_grpo_step)
+
+
 def _train_strategy(config, strategy: str, index: int, core: dict, saved: dict, global_step: int,
                     position: DataPosition, train_set, checkpointer, metrics_log: MetricsLog, progress: Progress,
                     epoch_steps: int):
     """Runs ``strategy`` from ``core['step']`` to ``train.num_steps``; returns (core, saved, global step)."""
     t = config.train
     batch_size, num_steps = int(t.batch_size), int(t.num_steps)
-    step_fn = grpo.make_grpo_step(config, strategy)
+    step_fn = _grpo_step(config, strategy)
     start = int(core["step"])
     if start >= num_steps:
         return core, saved, global_step
