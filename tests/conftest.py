@@ -11,6 +11,10 @@ from pathlib import Path
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(tempfile.gettempdir()) / "mdiff_jax_test_xla_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# The tests compile hundreds of small programs that each run for milliseconds: LLVM's optimisation passes cost more
+# than they save (the cold suite took 17 min with them, 12 without, on 2 cores). Every tolerance holds either way
+# (fast-math stays off), and each bitwise comparison is between runs under the same setting.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

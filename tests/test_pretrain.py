@@ -52,9 +52,15 @@ def _run(workdir, data, *overrides, check=True):
     return result
 
 
-def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data):
-    straight = tmp_path / "straight"
-    _run(straight, micro_data)
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory, micro_data):
+    """An uninterrupted micro run on one device (6 steps)."""
+    workdir = tmp_path_factory.mktemp("straight") / "run"
+    _run(workdir, micro_data)
+    return workdir
+
+
+def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data, straight):
     summary = json.loads((straight / "summary.json").read_text())
     for key in ("final_loss", "steps", "wall_s", "examples_per_sec", "ade_model", "ade_constant_velocity",
                 "params_sha256"):
@@ -112,16 +118,16 @@ def test_corrupt_scene_stops_naming_the_file(tmp_path, micro_data):
     assert result.returncode != 0 and "scene_003.npz" in result.stderr and "unreadable" in result.stderr
 
 
-def test_four_device_data_parallel_matches_one_device(tmp_path, micro_data):
-    one = _run(tmp_path / "one", micro_data, "--config.train.num_steps=3")
+def test_four_device_data_parallel_matches_one_device(tmp_path, micro_data, straight):
     env = dict(os.environ, PYTHONPATH=str(ROOT), XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    four = subprocess.run(_command(tmp_path / "four", micro_data, "--config.train.num_steps=3"), cwd=ROOT,
-                          capture_output=True, text=True, timeout=900, env=env)
+    four = subprocess.run(_command(tmp_path / "four", micro_data), cwd=ROOT, capture_output=True, text=True,
+                          timeout=900, env=env)
     assert four.returncode == 0, four.stderr[-3000:]
-    assert one.returncode == 0
     assert json.loads((tmp_path / "four" / "summary.json").read_text())["num_devices"] == 4
-    losses = [[json.loads(line)["loss"] for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
-              for name in ("one", "four")]
+    assert json.loads((straight / "summary.json").read_text())["num_devices"] == 1
+    losses = [[json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+              for run in (straight, tmp_path / "four")]
+    assert len(losses[0]) == len(losses[1]) == 6
     np.testing.assert_allclose(losses[1], losses[0], rtol=2e-4, atol=1e-5)
 
 

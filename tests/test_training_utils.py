@@ -120,3 +120,32 @@ def test_progress_line_shows_rate_and_eta():
     text = progress.line(11, loss=0.5)
     assert text.startswith("step 11/100 (11%) loss 0.5") and "ex/s" in text and "ETA" in text
     assert format_duration(3725) == "1h02m05s" and format_duration(65) == "1m05s"
+
+
+def test_by_config_reuses_the_built_function_for_equal_contents(monkeypatch):
+    import ml_collections
+
+    from mdiff_jax import config_cache
+
+    built = []
+
+    @config_cache.by_config("train")
+    def build(config, strategy):
+        built.append((config.model.width, strategy))
+        return object()
+
+    def config(width=8, steps=10):
+        return ml_collections.ConfigDict({"model": {"width": width}, "train": {"num_steps": steps}})
+
+    first = build(config(), "aggressive")
+    assert build(config(steps=40), "aggressive") is first  # a fresh, equal config; the ignored field differs
+    assert build(config(width=16), "aggressive") is not first
+    assert build(config(), "conservative") is not first
+    assert built == [(8, "aggressive"), (16, "aggressive"), (8, "conservative")]
+    monkeypatch.setattr(config_cache, "MAX_ENTRIES", 2)
+    build(config(width=32), "aggressive")  # keeps the two most recently used: (8, conservative), (32, aggressive)
+    assert len(build.cache) == 2 and len(built) == 4
+    build(config(), "conservative")
+    assert len(built) == 4
+    build(config(width=16), "aggressive")
+    assert built[-1] == (16, "aggressive") and len(built) == 5
