@@ -147,6 +147,25 @@ def test_refusals_name_the_problem(run, tmp_path):
         reproduce_run.setup(micro_config(), tmp_path / "foreign")
 
 
+def test_pretrain_from_copies_a_finished_run_of_the_same_config(run, tmp_path):
+    workdir, _ = run
+    source = workdir / "pretrain"
+    reproduction = reproduce_run.setup(_with(micro_config(), "pretrain_from", str(source)), tmp_path / "w")
+    reproduction.stage("pretrain", reproduction.pretrain)
+    copy = tmp_path / "w" / "pretrain"
+    assert (copy / "summary.json").read_bytes() == (source / "summary.json").read_bytes()
+    assert json.loads((copy / reproduce_run.STAGE_FILE).read_text())["result"] == json.loads(
+        (source / reproduce_run.STAGE_FILE).read_text())["result"]
+    assert sorted(p.name for p in (copy / "checkpoints").iterdir()) == sorted(
+        p.name for p in (source / "checkpoints").iterdir())
+    with pytest.raises(ValueError, match=r"different train config \(train\.num_steps\)"):
+        reproduce_run.setup(_with(_with(micro_config(), "pretrain_from", str(source)),
+                                  "full.pretrain.train.num_steps", 2), tmp_path / "x")
+    with pytest.raises(FileNotFoundError, match="no config.json there"):
+        reproduce_run.setup(_with(micro_config(), "pretrain_from", str(tmp_path)), tmp_path / "y")
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
 def _with(config, key: str, value):
     *blocks, field = key.split(".")
     target = config

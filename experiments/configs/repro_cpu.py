@@ -21,6 +21,9 @@ def _profile(*, pretrain: dict, grpo: dict, table1: dict, table2: dict, table3: 
 def get_config():
     c = ml_collections.ConfigDict()
     c.pretrain_config = "experiments/configs/tiny.py"  # stage a: the single-head model, data and training
+    # A finished pre-training run of exactly that config (every field, e.g. the README's main job runs/tiny) to
+    # copy as stage a instead of training again; "" trains.
+    c.pretrain_from = ""
     c.grpo_config = "experiments/configs/grpo_tiny.py"  # stages c and f: the GRPO hyper-parameters
     c.strategies = ("base", "aggressive", "conservative", "comfortable")  # stage b: the heads, in strategy-id order
     c.trained = ("aggressive", "conservative", "comfortable")  # stage c: GRPO'd one after another (explicit rewards)

@@ -8,7 +8,8 @@ stages call resume from their own checkpoints, so running again continues where 
 stage      what (reused implementation)
 =========  ======================================================================================================
 pretrain   (a) one head on synthetic scenes (:func:`mdiff_jax.training.pretrain.train_and_evaluate`, the
-           ``pretrain_config`` file with the profile's ``pretrain`` overrides)
+           ``pretrain_config`` file with the profile's ``pretrain`` overrides), or a copy of ``pretrain_from``, a
+           finished run of exactly that config
 heads      (b) the weight-sharing transfer to the four heads (:func:`mdiff_jax.training.run_dir.transfer_heads`)
 grpo       (c) GRPO of the ``trained`` heads with the explicit reward design (:func:`grpo_run.run_grpo`, the
            ``grpo_config`` file with the profile's ``grpo`` overrides)
@@ -152,6 +153,7 @@ class Reproduction:
         self.skipped: list[str] = []
         # Built now, so that a bad override stops the run before any work.
         self.pretrain_config = self._loaded(config.pretrain_config, config.pretrain, "pretrain")
+        self.pretrain_from = self._check_pretrain_from(config.get("pretrain_from", ""))
         self.grpo_base = self._loaded(config.grpo_config, config.grpo, "grpo")
         self._data = None
         self._model_config = None
@@ -161,6 +163,24 @@ class Reproduction:
         base = run_dir.load_config_file(path)
         apply_overrides(base, overrides, f"{self.config.profile}.{block}", str(path))
         return base
+
+    def _check_pretrain_from(self, source) -> Path | None:
+        """``pretrain_from``: a finished pre-training run of exactly the stage-a config, or None when unset.
+
+        Raises:
+            FileNotFoundError: no finished run there. ValueError: its config differs (the fields named).
+        """
+        if not source:
+            return None
+        source = Path(source)
+        for name in (run_dir.CONFIG_FILE, "summary.json"):
+            if not (source / name).is_file():
+                raise FileNotFoundError(f"pretrain_from={source}: no {name} there (not a finished pre-training run)")
+        try:
+            run_dir.check_workdir(self.pretrain_config, source, keys=tuple(self.pretrain_config.keys()))
+        except ValueError as e:
+            raise ValueError(f"pretrain_from={source} is not a run of this stage-a config: {e}") from None
+        return source
 
     def dir(self, stage: str) -> Path:
         return self.workdir / stage
@@ -247,9 +267,15 @@ class Reproduction:
     # -- stages --------------------------------------------------------------------------------------------------
 
     def pretrain(self, directory: Path) -> dict:
-        from mdiff_jax.training.pretrain import train_and_evaluate
+        if self.pretrain_from is not None:  # the same pre-training, already run (e.g. the README's runs/tiny)
+            logging.info(" copying the finished pre-training %s", self.pretrain_from)
+            shutil.copytree(self.pretrain_from, directory, dirs_exist_ok=True,
+                            ignore=shutil.ignore_patterns(STAGE_FILE))
+            summary = json.loads((directory / "summary.json").read_text())
+        else:
+            from mdiff_jax.training.pretrain import train_and_evaluate
 
-        summary = train_and_evaluate(self.pretrain_config, directory)
+            summary = train_and_evaluate(self.pretrain_config, directory)
         return {k: summary[k] for k in ("steps", "final_loss", "ade_model", "ade_constant_velocity", "wall_s")}
 
     def heads(self, directory: Path) -> dict:
