@@ -57,3 +57,16 @@ def random_scene(rng: np.random.Generator, cfg) -> dict[str, np.ndarray]:
 @pytest.fixture
 def small_cfg():
     return small_data_config()
+
+
+# The longest files first: the two xdist workers (one file at a time, `--dist loadfile`) then start on them and
+# share the many short files at the end, instead of one worker starting the micro reproduction last, alone.
+_LONGEST_FIRST = ("test_reproduce.py", "test_pretrain.py", "test_grpo_run.py")
+
+
+def pytest_collection_modifyitems(items):
+    def rank(item):
+        name = item.path.name
+        return _LONGEST_FIRST.index(name) if name in _LONGEST_FIRST else len(_LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: the order within each file is kept

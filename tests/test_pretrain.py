@@ -94,7 +94,11 @@ def test_unknown_config_key_is_named(tmp_path, micro_data):
     assert result.returncode != 0 and "num_stepz" in result.stderr
 
 
-def test_refuses_foreign_workdir_and_changed_model(tmp_path, micro_data):
+def _contents(workdir: Path) -> dict:
+    return {str(p.relative_to(workdir)): p.read_bytes() for p in sorted(workdir.rglob("*")) if p.is_file()}
+
+
+def test_refuses_foreign_workdir_and_changed_model(tmp_path, micro_data, straight):
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
@@ -102,10 +106,10 @@ def test_refuses_foreign_workdir_and_changed_model(tmp_path, micro_data):
     assert result.returncode != 0 and "refusing to overwrite" in result.stderr
     assert (foreign / "notes.txt").read_text() == "keep me"
 
-    run = tmp_path / "run"
-    _run(run, micro_data, "--config.train.num_steps=2")
-    result = _run(run, micro_data, "--config.train.num_steps=4", "--config.model.hidden_dim=16", check=False)
+    before = _contents(straight)
+    result = _run(straight, micro_data, "--config.train.num_steps=8", "--config.model.hidden_dim=16", check=False)
     assert result.returncode != 0 and "model.hidden_dim" in result.stderr
+    assert _contents(straight) == before  # nothing of the finished run was touched
 
 
 def test_corrupt_scene_stops_naming_the_file(tmp_path, micro_data):
@@ -131,15 +135,17 @@ def test_four_device_data_parallel_matches_one_device(tmp_path, micro_data, stra
     np.testing.assert_allclose(losses[1], losses[0], rtol=2e-4, atol=1e-5)
 
 
-def test_restart_after_a_kill_before_the_first_checkpoint(tmp_path, micro_data):
-    run = tmp_path / "run"
-    _run(run, micro_data, "--config.train.num_steps=2")
+def test_restart_after_a_kill_before_the_first_checkpoint(tmp_path, micro_data, straight):
     import shutil
 
+    run = tmp_path / "run"
+    shutil.copytree(straight, run)
     shutil.rmtree(run / "checkpoints")  # as if killed before its first checkpoint
     (run / "summary.json").unlink()
     with (run / "metrics.jsonl").open("a") as f:
         f.write('{"step": 1, "loss": 99.0}\n')
-    _run(run, micro_data, "--config.train.num_steps=2")
+    _run(run, micro_data)
     steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [1, 2]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    assert (json.loads((run / "summary.json").read_text())["params_sha256"]
+            == json.loads((straight / "summary.json").read_text())["params_sha256"])
