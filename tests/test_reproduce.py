@@ -111,6 +111,9 @@ def test_the_orderings_are_computed():
     flipped["table3"]["implicit"]["20"]["avg_speed"] = 1.0
     holds = {c["claim"]: c["holds"] for c in reproduce.orderings(flipped)}
     assert [holds[c] for c in holds] == [True, False, False, True]
+    for design in ("explicit", "implicit"):  # both designs gain score: neither "costs more"
+        flipped["table3"][design]["20"]["score"] = 99.0 if design == "explicit" else 99.5
+    assert not {c["claim"]: c["holds"] for c in reproduce.orderings(flipped)}[list(holds)[3]]
 
 
 def test_second_invocation_resumes_without_rerunning(run, caplog):

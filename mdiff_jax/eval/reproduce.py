@@ -88,7 +88,8 @@ def orderings(results: dict) -> list[dict]:
 
     Returns ``[{"claim", "holds", "detail"}]``: aggressive speed > base > conservative (Table 1); comfortable jerk
     the lowest (Table 1); with explicit rewards the Table 3 head's speed falls more, and its score falls more, than
-    with implicit ones (first to last epoch).
+    with implicit ones (first to last epoch). A Table 3 claim needs the explicit fall to be a fall (> 0): when
+    neither design costs any score, "explicit costs more" does not hold, whatever the noise between two gains.
     """
     out = []
     t1 = results.get("table1", {})
@@ -108,9 +109,9 @@ def orderings(results: dict) -> list[dict]:
         (ev, es), (iv, is_) = shifts["explicit"], shifts["implicit"]
         span = f"epoch {_epochs(t3['explicit'])[0]} -> {_epochs(t3['explicit'])[-1]}"
         out.append({"claim": "Table 3: explicit rewards lower the average speed more than implicit ones",
-                    "holds": ev > iv, "detail": f"speed decrease {span}: explicit {ev:.4f}, implicit {iv:.4f} m/s"})
+                    "holds": ev > max(iv, 0.0), "detail": f"speed decrease {span}: explicit {ev:.4f}, implicit {iv:.4f} m/s"})
         out.append({"claim": "Table 3: explicit rewards cost more closed-loop score than implicit ones",
-                    "holds": es > is_, "detail": f"score decrease {span}: explicit {es:.2f}, implicit {is_:.2f}"})
+                    "holds": es > max(is_, 0.0), "detail": f"score decrease {span}: explicit {es:.2f}, implicit {is_:.2f}"})
     return out
 
 
