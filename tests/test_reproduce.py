@@ -151,8 +151,11 @@ def test_refusals_name_the_problem(run, tmp_path):
 
 
 def test_pretrain_from_copies_a_finished_run_of_the_same_config(run, tmp_path):
+    import shutil
+
     workdir, _ = run
-    source = workdir / "pretrain"
+    source = tmp_path / "source"
+    shutil.copytree(workdir / "pretrain", source)
     reproduction = reproduce_run.setup(_with(micro_config(), "pretrain_from", str(source)), tmp_path / "w")
     reproduction.stage("pretrain", reproduction.pretrain)
     copy = tmp_path / "w" / "pretrain"
@@ -167,6 +170,9 @@ def test_pretrain_from_copies_a_finished_run_of_the_same_config(run, tmp_path):
     with pytest.raises(FileNotFoundError, match="no config.json there"):
         reproduce_run.setup(_with(micro_config(), "pretrain_from", str(tmp_path)), tmp_path / "y")
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    shutil.rmtree(source)  # a resumed run, its stage a complete, no longer needs the source
+    resumed = reproduce_run.setup(_with(micro_config(), "pretrain_from", str(source)), tmp_path / "w")
+    assert resumed.pretrain_from is None
 
 
 def _with(config, key: str, value):

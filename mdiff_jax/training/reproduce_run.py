@@ -153,7 +153,8 @@ class Reproduction:
         self.skipped: list[str] = []
         # Built now, so that a bad override stops the run before any work.
         self.pretrain_config = self._loaded(config.pretrain_config, config.pretrain, "pretrain")
-        self.pretrain_from = self._check_pretrain_from(config.get("pretrain_from", ""))
+        adopted = (self.dir("pretrain") / STAGE_FILE).exists()  # a resumed run needs the source no longer
+        self.pretrain_from = None if adopted else self._check_pretrain_from(config.get("pretrain_from", ""))
         self.grpo_base = self._loaded(config.grpo_config, config.grpo, "grpo")
         self._data = None
         self._model_config = None
