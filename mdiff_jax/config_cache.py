@@ -23,20 +23,20 @@ def config_key(config, ignore=()) -> str:
 
 
 def by_config(*ignore: str):
-    """Decorator for ``builder(config, *args)``: one result per distinct config contents (less the top-level fields
-    ``ignore``, which the built function must not read) and ``args`` (hashable); least recently used ones beyond
-    :data:`MAX_ENTRIES` are dropped."""
+    """Decorator for ``builder(config, *args, **kwargs)``: one result per distinct config contents (less the
+    top-level fields ``ignore``, which the built function must not read) and arguments (hashable); least recently
+    used ones beyond :data:`MAX_ENTRIES` are dropped."""
 
     def decorate(builder):
         cache: collections.OrderedDict = collections.OrderedDict()
 
         @functools.wraps(builder)
-        def cached(config, *args):
-            key = (config_key(config, ignore), args)
+        def cached(config, *args, **kwargs):
+            key = (config_key(config, ignore), args, tuple(sorted(kwargs.items())))
             if key in cache:
                 cache.move_to_end(key)
             else:
-                cache[key] = builder(config, *args)
+                cache[key] = builder(config, *args, **kwargs)
                 while len(cache) > MAX_ENTRIES:
                     cache.popitem(last=False)
             return cache[key]

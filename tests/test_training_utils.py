@@ -142,6 +142,8 @@ def test_by_config_reuses_the_built_function_for_equal_contents(monkeypatch):
     assert build(config(width=16), "aggressive") is not first
     assert build(config(), "conservative") is not first
     assert built == [(8, "aggressive"), (16, "aggressive"), (8, "conservative")]
+    with_kwargs = config_cache.by_config()(lambda config, *, steps: object())
+    assert with_kwargs(config(), steps=3) is with_kwargs(config(), steps=3) is not with_kwargs(config(), steps=4)
     monkeypatch.setattr(config_cache, "MAX_ENTRIES", 2)
     build(config(width=32), "aggressive")  # keeps the two most recently used: (8, conservative), (32, aggressive)
     assert len(build.cache) == 2 and len(built) == 4

@@ -15,12 +15,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mdiff_jax.config_cache import by_config
 from mdiff_jax.eval import closed_loop
 from mdiff_jax.sim import rollout, scenario
 
 COLUMNS = ("score", "no_collision", "drivable", "direction", "progress", "ttc", "speed_limit", "comfort", "mean_speed")
 BASELINES = (("log_replay", rollout.log_replay_planner), ("constant_velocity", rollout.constant_velocity_planner))
-_MODEL_ROLLOUTS: dict[tuple, tuple] = {}
 
 
 def load_scenarios(source, num: int | None = None) -> tuple[list[dict], list[str]]:
@@ -58,21 +58,18 @@ def resolve_num_steps(scenarios, steps: int | None = None) -> int:
     return num_steps
 
 
+@by_config()
 def model_rollout(config, *, current: int, num_steps: int, plan_interval: int, reactive: bool):
     """The model's jitted rollout ``fn(params, scn, schedule, rng) -> episodes``.
 
     The parameters are an argument (not constants of the program), so one compilation serves every head (the
-    strategy id is traced) and every parameter tree of ``config``'s model: cached per config object and settings.
+    strategy id is traced) and every parameter tree of ``config``'s model: cached per config contents and settings.
     """
-    key = (id(config), current, num_steps, plan_interval, reactive)
-    if key not in _MODEL_ROLLOUTS:
-        def fn(params, scn, schedule, rng):
-            return rollout.rollout(rollout.model_planner(params, config), scn, schedule, rng, data_config=config.data,
-                                   current=current, num_steps=num_steps, plan_interval=plan_interval,
-                                   reactive=reactive)
+    def fn(params, scn, schedule, rng):
+        return rollout.rollout(rollout.model_planner(params, config), scn, schedule, rng, data_config=config.data,
+                               current=current, num_steps=num_steps, plan_interval=plan_interval, reactive=reactive)
 
-        _MODEL_ROLLOUTS[key] = (config, jax.jit(fn))  # the config is kept so that its id is not reused
-    return _MODEL_ROLLOUTS[key][1]
+    return jax.jit(fn)
 
 
 def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive=False, num_steps=rollout.NUM_STEPS,

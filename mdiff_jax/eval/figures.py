@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mdiff_jax.config_cache import by_config
 from mdiff_jax.data.scene import INPUT_KEYS, SCENE_KEYS
 from mdiff_jax.eval import plot_scene
 from mdiff_jax.eval.plot_scene import plt  # matplotlib with the file-only backend selected
@@ -61,14 +62,10 @@ def load_scene_file(path, config) -> dict:
     return load_scene(path, config.data, extra_prefixes=("sim_", "meta_"))
 
 
-_ALL_HEADS: dict[int, tuple] = {}
-
-
+@by_config()
 def _all_heads_fn(config):
-    """The jitted ``plan_all_strategies`` of a config (one compilation per config object and batch shape)."""
-    if id(config) not in _ALL_HEADS:
-        _ALL_HEADS[id(config)] = (config, jax.jit(functools.partial(plan_all_strategies, config=config)))
-    return _ALL_HEADS[id(config)][1]
+    """The jitted ``plan_all_strategies`` of a config (one compilation per config contents and batch shape)."""
+    return jax.jit(functools.partial(plan_all_strategies, config=config))
 
 
 def plan_strategies(config, params, scenes: Mapping[str, np.ndarray], seed: int = 0) -> dict[str, np.ndarray]:

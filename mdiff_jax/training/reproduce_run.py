@@ -228,8 +228,8 @@ class Reproduction:
 
     @property
     def model_config(self):
-        """The heads' model config, ONE object for every evaluation (the jitted closed-loop rollout is cached per
-        config object: every head and parameter tree of the run then shares one compilation)."""
+        """The heads' model config, read once (the jitted closed-loop rollout is cached per config contents: every
+        head and parameter tree of the run shares one compilation)."""
         if self._model_config is None:
             self._model_config = run_dir.read_config(self.dir("heads"))
         return self._model_config
