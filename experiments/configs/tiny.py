@@ -13,7 +13,7 @@ def get_config():
     c.model.encoder_depth = 2
     c.model.decoder_depth = 2
     c.model.num_heads = 4
-    c.model.mixer_tokens = 32
+    c.model.mixer_tokens = 16
     c.model.mixer_channels = 64
     c.model.route_mixer_tokens = 16
     c.model.route_mixer_channels = 32
