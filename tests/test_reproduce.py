@@ -4,7 +4,7 @@ refusals (unknown config key, bad workdir, bad override).
 
 One module-scoped run of the micro profile below serves most tests: 1 pre-training step on 8 synthetic scenes, 1
 GRPO step of one head, 2 closed-loop scenarios of 12 steps, Table 3 at epochs 0, 1, 2 of one step (so each design's
-GRPO run is extended once).
+GRPO run is extended once), and a trade-off sweep of two variants at 1 step.
 """
 
 from __future__ import annotations
@@ -34,8 +34,18 @@ MICRO = {
     "table2": {"num_scenarios": 2, "num_steps": 12, "plan_interval": 5, "batch_size": 2,
                "modes": ("nonreactive", "reactive")},
     "table3": {"epochs": (0, 1, 2), "num_scenes": 2, "num_scenarios": 2},
+    "tradeoff": {"steps": (1,), "num_scenes": 2, "num_scenarios": 2},
     "figures": {"profile_scenes": 2},
 }
+# The sweep's reference is Table 3's explicit run (same head and GRPO config: its compilations are shared); the
+# other variant takes a step 100x as large.
+VARIANTS = {"grpo_tiny": {}, "big_steps": {"grpo": {"learning_rate": 0.1}}}
+
+
+def repro_config_grpo_rate() -> float:
+    from mdiff_jax.training.run_dir import load_config_file
+
+    return load_config_file(str(ROOT / repro_config().grpo_config)).grpo.learning_rate
 
 
 def micro_config() -> ml_collections.ConfigDict:
@@ -44,6 +54,8 @@ def micro_config() -> ml_collections.ConfigDict:
     c = repro_config()
     c.pretrain_config = str(ROOT / "tests" / "configs" / "micro_closed_loop.py")
     c.trained = ("conservative",)
+    c.tradeoff_strategy = "conservative"
+    c.tradeoff_variants = ml_collections.ConfigDict(VARIANTS)
     for block, value in MICRO.items():
         c.full[block] = ml_collections.ConfigDict(value)
     return c
@@ -87,8 +99,28 @@ def test_results_json_has_the_three_tables(run):
     meta = results["meta"]
     assert meta["profile"] == "full" and meta["policy_epoch_steps"] == 1 and meta["skipped_stages"] == []
     assert set(meta["stage_wall_s"]) == set(reproduce_run.STAGES)
-    for name in ("strategies", "profiles", "tradeoff", "tradeoff_paper"):
+    for name in ("strategies", "profiles", "tradeoff", "tradeoff_paper", "tradeoff_sweep"):
         assert Path(meta["figures"][name]).read_bytes().startswith(b"\x89PNG")
+
+
+def test_tradeoff_sweep_scores_each_variant(run):
+    workdir, results = run
+    sweep = results["tradeoff"]
+    assert sorted(sweep) == sorted(VARIANTS)
+    for points in sweep.values():
+        assert list(points) == ["0", "1"] and [p["steps"] for p in points.values()] == [0, 1]
+        assert set(points["1"]) >= {"avg_speed", "score", "jerk", "collision_rate", "offroad_rate", "reward"}
+    assert sweep["grpo_tiny"]["0"] == sweep["big_steps"]["0"]  # the transferred head, shared
+    # Each variant trains in its own run, with its overrides (the micro model's one-step groups are degenerate, so
+    # the points cannot tell the step sizes apart).
+    rates = {v: json.loads((workdir / "tradeoff" / v / "config.json").read_text())["grpo"]["learning_rate"]
+             for v in VARIANTS}
+    assert rates == {"grpo_tiny": repro_config_grpo_rate(), "big_steps": 0.1}
+    # The reference variant is Table 3's explicit run at epoch 1 (one step per epoch), trained again in its own
+    # directory: the same GRPO run, bit for bit.
+    assert sweep["grpo_tiny"]["1"]["avg_speed"] == results["table3"]["explicit"]["1"]["avg_speed"]
+    assert sorted(r["variant"] for r in results["tradeoff_ranking"]) == sorted(VARIANTS)
+    assert "## Trade-off sweep (beyond the paper)" in (workdir / "results.md").read_text()
 
 
 def test_results_md_has_the_tables_beside_the_paper(run):
@@ -116,6 +148,30 @@ def test_the_orderings_are_computed():
     assert not {c["claim"]: c["holds"] for c in reproduce.orderings(flipped)}[list(holds)[3]]
 
 
+def _sweep_points(*points):
+    return {str(steps): {"avg_speed": speed, "score": score} for steps, speed, score in points}
+
+
+def test_tradeoff_ranking_keeps_the_largest_shift_within_the_reference_score_loss():
+    rows = {
+        "ref": _sweep_points((0, 9.0, 50.0), (10, 9.5, 45.0), (20, 10.0, 40.0)),  # budget: a loss of 10
+        "far_but_costly": _sweep_points((0, 9.0, 50.0), (10, 9.8, 38.0), (20, 11.0, 30.0)),
+        "cheap": _sweep_points((0, 9.0, 50.0), (10, 10.2, 50.0), (20, 10.4, 39.0)),
+        "backwards": _sweep_points((0, 9.0, 50.0), (10, 8.0, 50.0)),
+    }
+    ranked = reproduce.tradeoff_ranking(rows, "ref")
+    assert [r["variant"] for r in ranked] == ["cheap", "ref", "backwards", "far_but_costly"]
+    cheap = ranked[0]
+    assert (cheap["steps"], round(cheap["shift"], 6), cheap["score_loss"], cheap["budget"]) == (10, 1.2, 0.0, 10.0)
+    assert ranked[2]["shift"] == -1.0 and ranked[2]["within_budget"]
+    assert not ranked[3]["within_budget"] and ranked[3]["score_loss"] == 12.0  # its smallest loss
+    # A conservative-style reference that slows down: shifts count downwards.
+    slow = {"ref": _sweep_points((0, 9.0, 50.0), (10, 8.0, 50.0)), "b": _sweep_points((0, 9.0, 50.0), (10, 8.5, 50.0))}
+    assert [(r["variant"], r["shift"]) for r in reproduce.tradeoff_ranking(slow, "ref")] == [("ref", 1.0), ("b", 0.5)]
+    with pytest.raises(ValueError, match="no reference variant 'nope'"):
+        reproduce.tradeoff_ranking(rows, "nope")
+
+
 def test_second_invocation_resumes_without_rerunning(run, caplog):
     workdir, results = run
     before = _mtimes(workdir)
@@ -141,6 +197,14 @@ def test_refusals_name_the_problem(run, tmp_path):
     assert not (tmp_path / "a").exists()
     with pytest.raises(ValueError, match="'sporty' is not one of the heads"):
         reproduce_run.setup(_with(micro_config(), "table3_strategy", "sporty"), tmp_path / "b")
+    with pytest.raises(ValueError, match=r"tradeoff_variants\.typo\.grpo\.kl_weight: .*has no field 'kl_weight'"):
+        reproduce_run.setup(_with(micro_config(), "tradeoff_variants.typo", {"grpo": {"kl_weight": 1.0}}),
+                            tmp_path / "c")
+    with pytest.raises(ValueError, match=r"full\.tradeoff\.steps must be GRPO step counts >= 1"):
+        reproduce_run.setup(_with(micro_config(), "full.tradeoff.steps", (0, 2)), tmp_path / "d")
+    with pytest.raises(ValueError, match="tradeoff_reference: 'nope' is not one of the tradeoff_variants"):
+        reproduce_run.setup(_with(micro_config(), "tradeoff_reference", "nope"), tmp_path / "e")
+    assert not any((tmp_path / name).exists() for name in "cde")
     (tmp_path / "file").write_text("x")
     with pytest.raises(NotADirectoryError, match="is a file"):
         reproduce_run.setup(micro_config(), tmp_path / "file")

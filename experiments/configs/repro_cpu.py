@@ -12,10 +12,18 @@ overrides of those files' fields (a field they do not have is an error).
 import ml_collections
 
 
-def _profile(*, pretrain: dict, grpo: dict, table1: dict, table2: dict, table3: dict,
+def _profile(*, pretrain: dict, grpo: dict, table1: dict, table2: dict, table3: dict, tradeoff: dict,
              figures: dict) -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict({"pretrain": pretrain, "grpo": grpo, "table1": table1, "table2": table2,
-                                      "table3": table3, "figures": figures})
+                                      "table3": table3, "tradeoff": tradeoff, "figures": figures})
+
+
+def _safety(strategy: str, factor: float) -> dict:
+    """The explicit design's safety weights of ``strategy`` scaled by ``factor`` (a variant's override)."""
+    from mdiff_jax.rl.config import EXPLICIT_WEIGHTS, SAFETY_TERMS
+
+    weights = EXPLICIT_WEIGHTS[strategy]
+    return {"grpo": {"rewards": {"explicit": {strategy: {t: factor * weights[t] for t in SAFETY_TERMS}}}}}
 
 
 def get_config():
@@ -30,6 +38,21 @@ def get_config():
     c.table3_strategy = "conservative"  # the paper's Table 3 head (its average speed goes down with training)
     c.table3_designs = ("explicit", "implicit")  # grpo.rewards.design of the two Table 3 runs
     c.seed = 0  # planner noise of the evaluations
+    # Stage tradeoff (issue 9, beyond the paper): GRPO variants of one head, explicit rewards, each a set of
+    # overrides of the grpo_config file, scored like Table 3 (open-loop average speed, closed-loop score) after each
+    # of the profile's tradeoff.steps GRPO steps. The reference, "grpo_tiny", is the file as it is: the ranking keeps
+    # each variant's largest shift within the reference's score loss.
+    c.tradeoff_strategy = "aggressive"
+    c.tradeoff_reference = "grpo_tiny"
+    c.tradeoff_variants = {
+        "grpo_tiny": {},
+        "kl_weak": {"grpo": {"kl_beta": 0.3}},  # beta KL(pi_theta || pi_ref), pi_ref the transferred head
+        "kl_strong": {"grpo": {"kl_beta": 3.0}},
+        "per_step_ratio": {"grpo": {"ratio": "per_step", "eta": 1.0}},  # DDPO / Flow-GRPO ratio (needs eta > 0)
+        "safety_x3": _safety(c.tradeoff_strategy, 3.0),  # collision / off-road / speeding weights x3
+        "safety_off": _safety(c.tradeoff_strategy, 0.0),
+        "lr_x3": {"grpo": {"learning_rate": 3e-3}},  # fewer, larger steps (the step count is the curve)
+    }
     # Sizes. table1.num_scenes / table3.num_scenes: open-loop held-out scenes (paper: 2,000 and 500); table2 /
     # table3 num_scenarios: closed-loop scenarios (paper: nuPlan val14 and 100). num_steps: simulated 0.1 s steps
     # (149 = 15 s); plan_interval 5: a new plan every 0.5 s (the paper's planning cycle). table3.epochs: GRPO policy
@@ -42,6 +65,7 @@ def get_config():
         table2={"num_scenarios": 100, "num_steps": 149, "plan_interval": 5, "batch_size": 20,
                 "modes": ("nonreactive", "reactive")},
         table3={"epochs": (0, 3, 5, 10, 15, 20), "num_scenes": 500, "num_scenarios": 100},
+        tradeoff={"steps": (10, 20, 40), "num_scenes": 500, "num_scenarios": 100},
         figures={"profile_scenes": 64},
     )
     # quick: the README's tiny pre-training as it is (about 10 of the 20 minutes: a shorter one leaves a model whose
@@ -53,6 +77,7 @@ def get_config():
         table2={"num_scenarios": 8, "num_steps": 80, "plan_interval": 5, "batch_size": 8,
                 "modes": ("nonreactive", "reactive")},
         table3={"epochs": (0, 5, 10, 20), "num_scenes": 100, "num_scenarios": 8},
+        tradeoff={"steps": (), "num_scenes": 100, "num_scenarios": 16},  # () skips the sweep
         figures={"profile_scenes": 16},
     )
     return c

@@ -225,14 +225,16 @@ DESIGN_COLORS = {"explicit": "#d62728", "implicit": "#1f77b4"}
 
 
 def save_tradeoff_plot(table3: Mapping[str, Mapping[str, Mapping[str, float]]], path,
-                       title: str | None = None) -> None:
-    """Behaviour shift (mean speed minus the first epoch's, m/s) against the closed-loop score, one line per reward
-    design, each point labelled with its GRPO epoch.
+                       title: str | None = None, legend: str = "reward design (points: epoch)") -> None:
+    """Behaviour shift (mean speed minus the first point's, m/s) against the closed-loop score, one line per reward
+    design (or sweep variant), each point labelled with its GRPO epoch (or step).
 
     Args:
-      table3: ``{design: {"<epoch>": {"avg_speed", "score"}}}`` (``results.json``'s ``table3``).
+      table3: ``{design: {"<epoch>": {"avg_speed", "score"}}}`` (``results.json``'s ``table3``, or its
+        ``tradeoff``: ``{variant: {"<steps>": ...}}``).
       path: the image file.
       title: default ``"Reward design trade-off"``.
+      legend: the legend's title.
     """
     fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
     for k, (design, points) in enumerate(table3.items()):
@@ -242,13 +244,13 @@ def save_tradeoff_plot(table3: Mapping[str, Mapping[str, Mapping[str, float]]], 
         color = DESIGN_COLORS.get(design, _EXTRA_COLORS[k % len(_EXTRA_COLORS)])
         ax.plot(shift, score, "-o", color=color, lw=1.6, ms=5, label=design)
         for e, x, y in zip(epochs, shift, score):
-            ax.annotate(f"{e}", (x, y), textcoords="offset points", xytext=(4, 4 - 12 * k), fontsize=8,
+            ax.annotate(f"{e}", (x, y), textcoords="offset points", xytext=(4, 4 - 12 * (k % 3)), fontsize=8,
                         color=color)  # one label row per design: coinciding points stay readable
     ax.axvline(0.0, color="#9e9e9e", lw=0.6)
-    ax.set_xlabel("behaviour shift: mean speed - epoch 0's (m/s)")
+    ax.set_xlabel("behaviour shift: mean speed - the first point's (m/s)")
     ax.set_ylabel("closed-loop score")
     ax.grid(True, lw=0.3, alpha=0.5)
-    ax.legend(title="reward design (points: epoch)", fontsize=8, title_fontsize=8)
+    ax.legend(title=legend, fontsize=8, title_fontsize=8)
     ax.set_title(title or "Reward design trade-off", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)

@@ -5,6 +5,8 @@
 * Table 2 (closed-loop score, non-reactive and reactive): :func:`table2_rows` from
   :func:`mdiff_jax.eval.closed_loop_eval.evaluate_closed_loop` (heads plus ``log_replay`` and ``constant_velocity``).
 * Table 3 (explicit vs implicit rewards over GRPO epochs): ``{design: {"<epoch>": {"avg_speed", "score"}}}``.
+* The trade-off sweep (beyond the paper): ``{variant: {"<steps>": point}}`` in the same shape, and
+  :func:`tradeoff_ranking`, which variant shifts the behaviour furthest for no more score loss than the reference.
 
 :func:`orderings` computes, from a results dict, whether each ordering the paper reports holds (the same function
 on :data:`PAPER` shows that the paper's numbers have them); :func:`results_markdown` renders the tables next to
@@ -67,9 +69,16 @@ def table2_rows(closed_loop_result: dict) -> dict:
     return {name: {c: float(row[c]) for c in TABLE2_COLUMNS} for name, row in rows.items()}
 
 
-def table3_point(avg_speed: float, score: float) -> dict:
-    """One Table 3 cell pair: open-loop average speed (m/s) and closed-loop score (x100)."""
-    return {"avg_speed": float(avg_speed), "score": float(score)}
+POINT_COLUMNS = ("jerk", "collision_rate", "offroad_rate")  # recorded beside a point's speed and score
+
+
+def behaviour_point(stats: dict, score: float, steps: int) -> dict:
+    """A Table 3 / trade-off sweep point of a head after ``steps`` GRPO steps: the open-loop average speed (m/s;
+    ``stats`` is :func:`mdiff_jax.eval.head_eval.evaluate_head`'s result), the closed-loop score (x100), and the
+    head's open-loop jerk and collision / off-road rates."""
+    point = {"avg_speed": float(stats["velocity"]), "score": float(score)}
+    point.update({c: float(stats[c]) for c in POINT_COLUMNS})
+    return dict(point, steps=int(steps))
 
 
 def _epochs(design_rows: dict) -> list[str]:
@@ -161,8 +170,53 @@ def table3_markdown(table3: dict) -> list[str]:
     return _table(["reward design", "epoch", "avg speed", "paper avg speed", "score", "paper score"], rows)
 
 
+def tradeoff_ranking(rows: dict, reference: str) -> list[dict]:
+    """The sweep's variants ranked by the behaviour shift they reach within the reference variant's score loss.
+
+    The shift of a point is its average speed minus the first point's, signed so that the reference's last point
+    shifts forward (the way its rewards push: up for aggressive, down for conservative); its score loss is the first
+    point's score minus its own. The budget is the reference's largest score loss (0 when it lost none); for every
+    variant the point with the largest shift within that budget is kept (none: the variant loses more score at
+    every step count). Returns ``[{"variant", "steps", "shift", "score_loss", "within_budget", "budget"}]``,
+    largest shift first, variants with no point within the budget last, by their smallest loss.
+    """
+    if reference not in rows:
+        raise ValueError(f"the sweep has no reference variant {reference!r} (variants: {', '.join(rows)})")
+
+    def points(name):
+        labels = sorted(rows[name], key=int)
+        first = rows[name][labels[0]]
+        return [(int(label), rows[name][label]["avg_speed"] - first["avg_speed"],
+                 first["score"] - rows[name][label]["score"]) for label in labels[1:]]
+
+    ref = points(reference)
+    sign = -1.0 if ref and ref[-1][1] < 0 else 1.0
+    budget = max([0.0] + [loss for _, _, loss in ref])
+    ranked = []
+    for name in rows:
+        candidates = [(steps, sign * shift, loss) for steps, shift, loss in points(name)]
+        within = [c for c in candidates if c[2] <= budget + 1e-9]
+        steps, shift, loss = max(within, key=lambda c: c[1]) if within else min(candidates, key=lambda c: c[2])
+        ranked.append({"variant": name, "steps": steps, "shift": shift, "score_loss": loss,
+                       "within_budget": bool(within), "budget": budget})
+    return sorted(ranked, key=lambda r: (not r["within_budget"], -r["shift"] if r["within_budget"] else r["score_loss"]))
+
+
+def tradeoff_markdown(rows: dict) -> list[str]:
+    """Trade-off sweep lines: per variant and step count the speed shift, score change and safety rates."""
+    lines = []
+    for name, points in rows.items():
+        labels = sorted(points, key=int)
+        first = points[labels[0]]
+        for label in labels:
+            p = points[label]
+            lines.append([name, label, _cell(p["avg_speed"] - first["avg_speed"], 4), _cell(p["score"] - first["score"]),
+                          _cell(p["jerk"]), _cell(100 * p["collision_rate"], 1), _cell(100 * p["offroad_rate"], 1)])
+    return _table(["variant", "GRPO steps", "speed shift", "score change", "jerk", "collision %", "off-road %"], lines)
+
+
 TITLES = {"table1": "Table 1: open loop", "table2": "Table 2: closed loop",
-          "table3": "Table 3: explicit vs implicit rewards"}
+          "table3": "Table 3: explicit vs implicit rewards", "tradeoff": "Trade-off sweep (beyond the paper)"}
 
 
 def _notes(meta: dict) -> dict:
@@ -174,6 +228,9 @@ def _notes(meta: dict) -> dict:
         "table3": f"Ours: the {get('table3_strategy')} head; average speed (m/s) on {get('table3_num_scenes')} "
                   f"held-out scenes, non-reactive closed-loop score on {get('table3_num_scenarios')} scenarios; an "
                   f"epoch is grpo.steps_per_epoch = {get('policy_epoch_steps')} GRPO step(s).",
+        "tradeoff": f"GRPO variants of the {get('tradeoff_strategy')} head (explicit rewards; "
+                    "`tradeoff_variants` in the config), scored as Table 3 with the non-reactive closed-loop score on "
+                    f"{get('tradeoff_num_scenarios')} scenarios; shifts and changes against the transferred head.",
     }
 
 
@@ -189,6 +246,14 @@ def results_markdown(results: dict) -> str:
         if key in results:
             lines += [f"## {TITLES[key]}", "", f"{notes[key]} Paper: {PAPER_SOURCES[key]}.", ""]
             lines += render(results[key]) + [""]
+    if results.get("tradeoff"):
+        lines += [f"## {TITLES['tradeoff']}", "", notes["tradeoff"], ""] + tradeoff_markdown(results["tradeoff"])
+        lines += ["", "Largest shift within the reference's score loss:", ""]
+        for r in results.get("tradeoff_ranking", []):
+            where = "within" if r["within_budget"] else "over"
+            lines.append(f"- {r['variant']}: shift {r['shift']:.4f} m/s at {r['steps']} steps, score loss "
+                         f"{r['score_loss']:.2f} ({where} the budget {r['budget']:.2f})")
+        lines.append("")
     lines += ["## Orderings checked", ""]
     for check in results.get("orderings", orderings(results)):
         lines.append(f"- {check['claim']}: **{'holds' if check['holds'] else 'does not hold'}** ({check['detail']})")

@@ -18,6 +18,7 @@ TRAJECTORY_BASES = ("waypoints", "dct")
 
 # Constraint terms shared by every strategy in both designs.
 _SAFETY = {"collision": -10.0, "off_road": -5.0, "speeding": -2.0}
+SAFETY_TERMS = tuple(_SAFETY)  # the constraint terms (the trade-off sweep scales them)
 # The implicit design's general objective: safety + smoothness + efficiency.
 _GENERAL = {**_SAFETY, "jerk": -0.05, "acceleration": -0.1, "lateral_acceleration": -0.1, "velocity": 0.1}
 

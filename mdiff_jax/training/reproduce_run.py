@@ -20,17 +20,23 @@ table3     (f) paper Table 3: explicit vs implicit rewards for ``table3_strategy
            ``table3.epochs``: one GRPO run per design, extended epoch by epoch (``run_grpo`` again with a larger
            ``train.num_steps`` continues it), each epoch's EMA head scored for its open-loop average speed (the
            GRPO run's own held-out evaluation) and its non-reactive closed-loop score; epoch 0 is the transferred head
+tradeoff   (f') beyond the paper: the ``tradeoff_variants`` of the GRPO config (KL weight, ratio, safety weights,
+           step size) for ``tradeoff_strategy``, explicit rewards, each run scored as Table 3 after each of
+           ``tradeoff.steps`` steps (none: the stage records an empty sweep)
 figures    (g) every head on a held-out scene and the speed / acceleration profiles
-           (:mod:`mdiff_jax.eval.figures`), and the Table 3 trade-off plot (ours and the paper's)
+           (:mod:`mdiff_jax.eval.figures`), the Table 3 trade-off plot (ours and the paper's) and the sweep's
 =========  ======================================================================================================
 
-Then ``results.json`` (``table1``, ``table2``, ``table3``, ``orderings``, ``meta``) and ``results.md``
+Then ``results.json`` (``table1``, ``table2``, ``table3``, ``tradeoff``, ``orderings``, with a sweep
+``tradeoff_ranking`` against ``tradeoff_reference``, ``meta``) and ``results.md``
 (:func:`mdiff_jax.eval.reproduce.results_markdown`) are written to ``workdir``. The evaluations use the
 pre-training run's held-out scenes (their ``sim_*`` logs for the closed loop).
 
 Config (``experiments/configs/repro_cpu.py``): top-level ``pretrain_config``, ``grpo_config``, ``strategies``,
-``trained``, ``table3_strategy``, ``table3_designs``, ``seed``, and two size profiles ``full`` / ``quick`` with
-blocks ``pretrain``, ``grpo`` (overrides), ``table1``, ``table2``, ``table3`` and ``figures``. The workdir's
+``trained``, ``table3_strategy``, ``table3_designs``, ``tradeoff_strategy``, ``tradeoff_variants``,
+``tradeoff_reference``, ``seed``, and
+two size profiles ``full`` / ``quick`` with blocks ``pretrain``, ``grpo`` (overrides), ``table1``, ``table2``,
+``table3``, ``tradeoff`` and ``figures``. The workdir's
 ``config.json`` is the resolved config (shared fields + the chosen profile's blocks); a workdir made with another
 one is refused, naming the differing fields.
 """
@@ -49,8 +55,8 @@ from mdiff_jax.training import run_dir
 from mdiff_jax.training.metrics import format_duration, write_json_atomic
 
 PROFILES = ("full", "quick")
-BLOCKS = ("pretrain", "grpo", "table1", "table2", "table3", "figures")
-STAGES = ("pretrain", "heads", "grpo", "table1", "table2", "table3", "figures")
+BLOCKS = ("pretrain", "grpo", "table1", "table2", "table3", "tradeoff", "figures")
+STAGES = ("pretrain", "heads", "grpo", "table1", "table2", "table3", "tradeoff", "figures")
 STAGE_FILE = "stage.json"
 RESULTS_JSON, RESULTS_MD = "results.json", "results.md"
 
@@ -102,7 +108,7 @@ def _validate(c) -> None:
     from mdiff_jax.eval.reproduce import DESIGNS, MODES
 
     strategies = tuple(c.strategies)
-    for name in (*tuple(c.trained), c.table3_strategy):
+    for name in (*tuple(c.trained), c.table3_strategy, c.tradeoff_strategy):
         if name not in strategies:
             raise ValueError(f"{name!r} is not one of the heads (strategies: {', '.join(strategies)})")
     for design in c.table3_designs:
@@ -113,9 +119,15 @@ def _validate(c) -> None:
             raise ValueError(f"{c.profile}.table2.modes: {mode!r} is not one of {MODES}")
     if not c.table3.epochs or any(int(e) < 0 for e in c.table3.epochs):
         raise ValueError(f"{c.profile}.table3.epochs must be non-negative epochs, got {tuple(c.table3.epochs)}")
+    if c.tradeoff_reference not in c.tradeoff_variants:
+        raise ValueError(f"tradeoff_reference: {c.tradeoff_reference!r} is not one of the tradeoff_variants "
+                         f"({', '.join(c.tradeoff_variants)})")
+    if any(int(n) < 1 for n in c.tradeoff.steps):
+        raise ValueError(f"{c.profile}.tradeoff.steps must be GRPO step counts >= 1, got {tuple(c.tradeoff.steps)}")
     sizes = {"table1": ("num_scenes", "batch_size"), "table2": ("num_scenarios", "num_steps", "plan_interval",
                                                                 "batch_size"),
-             "table3": ("num_scenes", "num_scenarios"), "figures": ("profile_scenes",)}
+             "table3": ("num_scenes", "num_scenarios"), "tradeoff": ("num_scenes", "num_scenarios"),
+             "figures": ("profile_scenes",)}
     for block, keys in sizes.items():
         for key in keys:
             if int(c[block][key]) < 1:
@@ -156,6 +168,10 @@ class Reproduction:
         adopted = (self.dir("pretrain") / STAGE_FILE).exists()  # a resumed run needs the source no longer
         self.pretrain_from = None if adopted else self._check_pretrain_from(config.get("pretrain_from", ""))
         self.grpo_base = self._loaded(config.grpo_config, config.grpo, "grpo")
+        self.tradeoff_configs = {
+            name: self.scored_grpo_config(config.tradeoff_strategy, "explicit", config.tradeoff.num_scenes,
+                                          overrides, f"tradeoff_variants.{name}")
+            for name, overrides in config.tradeoff_variants.items()}
         self._data = None
         self._model_config = None
         self._params: dict[str, dict] = {}
@@ -253,6 +269,16 @@ class Reproduction:
         c.grpo.rewards.design = design
         return c
 
+    def scored_grpo_config(self, strategy: str, design: str, num_scenes: int, overrides=None,
+                           where: str = "") -> ml_collections.ConfigDict:
+        """:meth:`grpo_config` plus ``overrides`` (a sweep variant's; one the file cannot take fails, named as
+        ``where``), its held-out evaluation the open-loop average speed of a Table 3 / sweep point."""
+        c = self.grpo_config(strategy, design)
+        if overrides:
+            apply_overrides(c, overrides, where, str(self.config.grpo_config))
+        c.eval.num_scenes, c.eval.sde_samples = int(num_scenes), 0
+        return c
+
     def closed_loop(self, config, params, num_scenarios: int, reactive: bool, strategies=None, baselines=True):
         from mdiff_jax.eval import closed_loop_eval
 
@@ -264,6 +290,68 @@ class Reproduction:
             baselines=baselines, strategies=strategies, paths=paths,
             log=lambda name, row: logging.info("  %s: score %.2f, mean speed %.2f m/s", name, row["score"],
                                                row["mean_speed"]))
+
+    def head_score(self, params, strategy: str, num_scenarios: int) -> float:
+        """A head's non-reactive closed-loop score on the first ``num_scenarios`` held-out scenarios (x100)."""
+        result = self.closed_loop(self.model_config, params, num_scenarios, False, strategies=(strategy,),
+                                  baselines=False)
+        return result["strategies"][strategy]["score"]
+
+    def transferred_point(self, g, num_scenarios: int) -> dict:
+        """The behaviour / score point of ``g.strategy``'s head before GRPO (the transferred head), evaluated as
+        ``g``'s GRPO run evaluates its own (``g.eval``)."""
+        from mdiff_jax.eval.head_eval import evaluate_head
+        from mdiff_jax.eval.reproduce import behaviour_point
+        from mdiff_jax.training.grpo_run import make_run_config
+
+        run_config, e = make_run_config(g, self.dir("heads")), g.eval
+        stats = evaluate_head(run_config, self.params("heads"), g.strategy, self.data.eval, num=int(e.num_scenes),
+                              batch_size=int(e.batch_size), seed=int(e.seed))
+        return behaviour_point(stats, self.head_score(self.params("heads"), g.strategy, num_scenarios), steps=0)
+
+    def trained_point(self, g, directory: Path, steps: int, num_scenarios: int) -> dict:
+        """The point of ``g``'s GRPO run in ``directory`` after ``steps`` steps: the run is started or extended to
+        that length (``run_grpo`` continues its checkpoint), then its EMA head is scored.
+
+        Raises:
+            RuntimeError: the run in ``directory`` is already past ``steps``.
+        """
+        from mdiff_jax.eval.reproduce import behaviour_point
+        from mdiff_jax.training.grpo_run import run_grpo
+
+        g = ml_collections.ConfigDict(g.to_dict())
+        g.train.num_steps = steps
+        summary = run_grpo(g, self.dir("heads"), directory)
+        if int(summary["steps"]) != steps:
+            raise RuntimeError(f"{directory}: the GRPO run is at step {summary['steps']}, not at step {steps}: use "
+                               "a new --workdir")
+        _, params = run_dir.load_params(directory)
+        return dict(behaviour_point(summary["after"], self.head_score(params, g.strategy, num_scenarios),
+                                    steps=steps), reward=summary["reward_after"])
+
+    def curves(self, directory: Path, configs: dict, lengths: dict, num_scenarios: int) -> dict:
+        """``{run: {label: point}}``: each GRPO config of ``configs`` run in ``directory/<run>`` and scored after
+        each of ``lengths`` (``{label: steps}``, steps 0 = the transferred head, shared by the runs). Every point is
+        cached in ``directory/points``, so an interrupted stage resumes at the next one."""
+        points = directory / "points"
+        points.mkdir(exist_ok=True)
+        rows = {name: {} for name in configs}
+        if any(steps == 0 for steps in lengths.values()):
+            first = next(iter(configs.values()))
+            logging.info(" %s head before GRPO (the transferred head)", first.strategy)
+            point = self.cached(points / "steps_0.json", lambda: self.transferred_point(first, num_scenarios))
+            for name in rows:
+                rows[name].update({label: point for label, steps in lengths.items() if steps == 0})
+        for name, g in configs.items():
+            for label, steps in sorted(lengths.items(), key=lambda item: item[1]):
+                if steps == 0:
+                    continue
+                logging.info(" %s: %s (GRPO step %d)", name, label, steps)
+                point = self.cached(points / f"{name}_{steps}.json",
+                                    lambda g=g, n=name, k=steps: self.trained_point(g, directory / n, k, num_scenarios))
+                logging.info("  avg speed %.4f m/s, score %.2f", point["avg_speed"], point["score"])
+                rows[name][label] = point
+        return rows
 
     # -- stages --------------------------------------------------------------------------------------------------
 
@@ -325,61 +413,26 @@ class Reproduction:
         return {"rows": rows, "num_scenarios": count}
 
     def table3(self, directory: Path) -> dict:
-        from mdiff_jax.eval.head_eval import evaluate_head
-        from mdiff_jax.eval.reproduce import table3_point
-        from mdiff_jax.training.grpo_run import make_run_config, policy_epoch_steps, run_grpo
+        from mdiff_jax.training.grpo_run import make_run_config, policy_epoch_steps
 
         c, t3 = self.config, self.config.table3
-        strategy, heads = c.table3_strategy, self.dir("heads")
-        points = directory / "points"
-        points.mkdir(exist_ok=True)
+        configs = {design: self.scored_grpo_config(c.table3_strategy, design, t3.num_scenes)
+                   for design in c.table3_designs}
+        epoch_steps = policy_epoch_steps(make_run_config(configs[c.table3_designs[0]], self.dir("heads")),
+                                         len(self.data.train))
+        epochs = {str(e): e * epoch_steps for e in sorted({int(e) for e in t3.epochs})}
+        return {"rows": self.curves(directory, configs, epochs, int(t3.num_scenarios)),
+                "policy_epoch_steps": epoch_steps}
 
-        def design_config(design):
-            g = self.grpo_config(strategy, design)
-            g.eval.num_scenes, g.eval.sde_samples = int(t3.num_scenes), 0  # the open-loop speed of Table 3
-            return g
+    def tradeoff(self, directory: Path) -> dict:
+        t = self.config.tradeoff
+        if not t.steps:
+            return {"rows": {}, "strategy": self.config.tradeoff_strategy}
+        lengths = {str(n): n for n in sorted({0, *(int(n) for n in t.steps)})}
+        return {"rows": self.curves(directory, self.tradeoff_configs, lengths, int(t.num_scenarios)),
+                "strategy": self.config.tradeoff_strategy}
 
-        run_config = make_run_config(design_config(c.table3_designs[0]), heads)
-        epoch_steps = policy_epoch_steps(run_config, len(self.data.train))
-
-        def score(params):
-            result = self.closed_loop(self.model_config, params, int(t3.num_scenarios), False,
-                                      strategies=(strategy,), baselines=False)
-            return result["strategies"][strategy]["score"]
-
-        def initial():
-            e = run_config.eval
-            stats = evaluate_head(run_config, self.params("heads"), strategy, self.data.eval, num=int(e.num_scenes),
-                                  batch_size=int(e.batch_size), seed=int(e.seed))
-            return table3_point(stats["velocity"], score(self.params("heads")))
-
-        def trained(design, epoch):
-            g = design_config(design)
-            g.train.num_steps = epoch * epoch_steps
-            summary = run_grpo(g, heads, directory / design)
-            if int(summary["steps"]) != epoch * epoch_steps:
-                raise RuntimeError(f"{directory / design}: the GRPO run is at step {summary['steps']}, not at epoch "
-                                   f"{epoch} ({epoch * epoch_steps} steps): use a new --workdir")
-            _, params = run_dir.load_params(directory / design)
-            return dict(table3_point(summary["after"]["velocity"], score(params)), steps=epoch * epoch_steps,
-                        reward=summary["reward_after"])
-
-        epochs = sorted({int(e) for e in t3.epochs})
-        table = {design: {} for design in c.table3_designs}
-        if 0 in epochs:
-            logging.info(" %s head at epoch 0 (the transferred head)", strategy)
-            point = self.cached(points / "epoch_0.json", initial)
-            for design in table:
-                table[design]["0"] = point
-        for design in table:
-            for epoch in (e for e in epochs if e > 0):
-                logging.info(" %s rewards, epoch %d (GRPO step %d)", design, epoch, epoch * epoch_steps)
-                point = self.cached(points / f"{design}_{epoch}.json", lambda d=design, e=epoch: trained(d, e))
-                logging.info("  avg speed %.4f m/s, score %.2f", point["avg_speed"], point["score"])
-                table[design][str(epoch)] = point
-        return {"rows": table, "policy_epoch_steps": epoch_steps}
-
-    def figures(self, directory: Path, table3: dict) -> dict:
+    def figures(self, directory: Path, table3: dict, tradeoff: dict) -> dict:
         from mdiff_jax.data.loader import read_batch
         from mdiff_jax.eval import figures
         from mdiff_jax.eval.reproduce import PAPER
@@ -398,6 +451,11 @@ class Reproduction:
                                    title=f"Reward design trade-off, {self.config.table3_strategy} head (Table 3)")
         figures.save_tradeoff_plot(PAPER["table3"], paths["tradeoff_paper"],
                                    title="Reward design trade-off in the paper's Table 3 (nuPlan)")
+        if tradeoff["rows"]:
+            paths["tradeoff_sweep"] = directory / "tradeoff_sweep.png"
+            figures.save_tradeoff_plot(tradeoff["rows"], paths["tradeoff_sweep"], legend="GRPO variant (points: steps)",
+                                       title=f"GRPO variants of the {tradeoff['strategy']} head: behaviour shift "
+                                             "against closed-loop score")
         return {name: str(path) for name, path in paths.items()}
 
     # -- all -----------------------------------------------------------------------------------------------------
@@ -415,9 +473,14 @@ class Reproduction:
         table1 = self.stage("table1", self.table1)
         table2 = self.stage("table2", self.table2)
         table3 = self.stage("table3", self.table3)
-        figures = self.stage("figures", lambda d: self.figures(d, table3["rows"]))
-        results = {"table1": table1["rows"], "table2": table2["rows"], "table3": table3["rows"]}
+        tradeoff = self.stage("tradeoff", self.tradeoff)
+        figures = self.stage("figures", lambda d: self.figures(d, table3["rows"], tradeoff))
+        results = {"table1": table1["rows"], "table2": table2["rows"], "table3": table3["rows"],
+                   "tradeoff": tradeoff["rows"]}
         results["orderings"] = reproduce.orderings(results)
+        if results["tradeoff"]:
+            results["tradeoff_ranking"] = reproduce.tradeoff_ranking(results["tradeoff"],
+                                                                     self.config.tradeoff_reference)
         t2 = self.config.table2
         results["meta"] = {
             "profile": self.config.profile, "strategies": list(self.config.strategies),
@@ -426,7 +489,9 @@ class Reproduction:
             "table3_strategy": self.config.table3_strategy,
             "table3_num_scenes": min(int(self.config.table3.num_scenes), len(self.data.eval)),
             "table3_num_scenarios": min(int(self.config.table3.num_scenarios), len(self.data.eval)),
-            "policy_epoch_steps": table3["policy_epoch_steps"], "pretrain": pre, "grpo": grpo["strategies"],
+            "policy_epoch_steps": table3["policy_epoch_steps"], "tradeoff_strategy": tradeoff["strategy"],
+            "tradeoff_num_scenarios": min(int(self.config.tradeoff.num_scenarios), len(self.data.eval)),
+            "pretrain": pre, "grpo": grpo["strategies"],
             "figures": figures, "stage_wall_s": dict(self.wall), "skipped_stages": list(self.skipped),
             "wall_s": time.perf_counter() - start,
         }
