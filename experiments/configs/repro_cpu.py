@@ -46,8 +46,8 @@ def get_config():
     c.tradeoff_reference = "grpo_tiny"
     c.tradeoff_variants = {
         "grpo_tiny": {},
-        "kl_weak": {"grpo": {"kl_beta": 0.3}},  # beta KL(pi_theta || pi_ref), pi_ref the transferred head
-        "kl_strong": {"grpo": {"kl_beta": 3.0}},
+        "kl_weak": {"grpo": {"kl_beta": 0.03}},  # beta KL(pi_theta || pi_ref), pi_ref the transferred head
+        "kl_strong": {"grpo": {"kl_beta": 0.3}},  # 3.0 froze the head
         "per_step_ratio": {"grpo": {"ratio": "per_step", "eta": 1.0}},  # DDPO / Flow-GRPO ratio (needs eta > 0)
         "safety_x3": _safety(c.tradeoff_strategy, 3.0),  # collision / off-road / speeding weights x3
         "safety_off": _safety(c.tradeoff_strategy, 0.0),

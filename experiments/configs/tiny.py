@@ -13,7 +13,9 @@ def get_config():
     c.model.encoder_depth = 2
     c.model.decoder_depth = 2
     c.model.num_heads = 4
-    c.model.mixer_tokens = 16
+    # 16 tokens train 1.8x faster to the same ADE, but GRPO then no longer makes the comfortable head the smoothest
+    # (BUILD_NOTES, Training, session 5).
+    c.model.mixer_tokens = 32
     c.model.mixer_channels = 64
     c.model.route_mixer_tokens = 16
     c.model.route_mixer_channels = 32
