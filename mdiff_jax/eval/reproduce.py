@@ -69,7 +69,7 @@ def table2_rows(closed_loop_result: dict) -> dict:
     return {name: {c: float(row[c]) for c in TABLE2_COLUMNS} for name, row in rows.items()}
 
 
-POINT_COLUMNS = ("jerk", "collision_rate", "offroad_rate")  # recorded beside a point's speed and score
+POINT_COLUMNS = ("jerk", "collision_rate", "offroad_rate")  # recorded beside a point's speed and score (rates in %)
 
 
 def behaviour_point(stats: dict, score: float, steps: int) -> dict:
@@ -118,9 +118,11 @@ def orderings(results: dict) -> list[dict]:
         (ev, es), (iv, is_) = shifts["explicit"], shifts["implicit"]
         span = f"epoch {_epochs(t3['explicit'])[0]} -> {_epochs(t3['explicit'])[-1]}"
         out.append({"claim": "Table 3: explicit rewards lower the average speed more than implicit ones",
-                    "holds": ev > max(iv, 0.0), "detail": f"speed decrease {span}: explicit {ev:.4f}, implicit {iv:.4f} m/s"})
+                    "holds": ev > max(iv, 0.0),
+                    "detail": f"speed decrease {span}: explicit {ev:.4f}, implicit {iv:.4f} m/s"})
         out.append({"claim": "Table 3: explicit rewards cost more closed-loop score than implicit ones",
-                    "holds": es > max(is_, 0.0), "detail": f"score decrease {span}: explicit {es:.2f}, implicit {is_:.2f}"})
+                    "holds": es > max(is_, 0.0),
+                    "detail": f"score decrease {span}: explicit {es:.2f}, implicit {is_:.2f}"})
     return out
 
 
@@ -199,7 +201,8 @@ def tradeoff_ranking(rows: dict, reference: str) -> list[dict]:
         steps, shift, loss = max(within, key=lambda c: c[1]) if within else min(candidates, key=lambda c: c[2])
         ranked.append({"variant": name, "steps": steps, "shift": shift, "score_loss": loss,
                        "within_budget": bool(within), "budget": budget})
-    return sorted(ranked, key=lambda r: (not r["within_budget"], -r["shift"] if r["within_budget"] else r["score_loss"]))
+    return sorted(ranked, key=lambda r: (not r["within_budget"],
+                                         -r["shift"] if r["within_budget"] else r["score_loss"]))
 
 
 def tradeoff_markdown(rows: dict) -> list[str]:
@@ -210,8 +213,9 @@ def tradeoff_markdown(rows: dict) -> list[str]:
         first = points[labels[0]]
         for label in labels:
             p = points[label]
-            lines.append([name, label, _cell(p["avg_speed"] - first["avg_speed"], 4), _cell(p["score"] - first["score"]),
-                          _cell(p["jerk"]), _cell(100 * p["collision_rate"], 1), _cell(100 * p["offroad_rate"], 1)])
+            lines.append([name, label, _cell(p["avg_speed"] - first["avg_speed"], 4),
+                          _cell(p["score"] - first["score"]), _cell(p["jerk"]), _cell(p["collision_rate"], 1),
+                          _cell(p["offroad_rate"], 1)])
     return _table(["variant", "GRPO steps", "speed shift", "score change", "jerk", "collision %", "off-road %"], lines)
 
 

@@ -34,11 +34,10 @@ pre-training run's held-out scenes (their ``sim_*`` logs for the closed loop).
 
 Config (``experiments/configs/repro_cpu.py``): top-level ``pretrain_config``, ``grpo_config``, ``strategies``,
 ``trained``, ``table3_strategy``, ``table3_designs``, ``tradeoff_strategy``, ``tradeoff_variants``,
-``tradeoff_reference``, ``seed``, and
-two size profiles ``full`` / ``quick`` with blocks ``pretrain``, ``grpo`` (overrides), ``table1``, ``table2``,
-``table3``, ``tradeoff`` and ``figures``. The workdir's
-``config.json`` is the resolved config (shared fields + the chosen profile's blocks); a workdir made with another
-one is refused, naming the differing fields.
+``tradeoff_reference``, ``seed``, and two size profiles ``full`` / ``quick`` with blocks ``pretrain``, ``grpo``
+(overrides), ``table1``, ``table2``, ``table3``, ``tradeoff`` and ``figures``. The workdir's ``config.json`` is the
+resolved config (shared fields + the chosen profile's blocks); a workdir made with another one is refused, naming
+the differing fields.
 """
 
 from __future__ import annotations
@@ -453,9 +452,9 @@ class Reproduction:
                                    title="Reward design trade-off in the paper's Table 3 (nuPlan)")
         if tradeoff["rows"]:
             paths["tradeoff_sweep"] = directory / "tradeoff_sweep.png"
-            figures.save_tradeoff_plot(tradeoff["rows"], paths["tradeoff_sweep"], legend="GRPO variant (points: steps)",
+            figures.save_tradeoff_plot(tradeoff["rows"], paths["tradeoff_sweep"],
                                        title=f"GRPO variants of the {tradeoff['strategy']} head: behaviour shift "
-                                             "against closed-loop score")
+                                             "against closed-loop score", legend="GRPO variant (points: steps)")
         return {name: str(path) for name, path in paths.items()}
 
     # -- all -----------------------------------------------------------------------------------------------------
