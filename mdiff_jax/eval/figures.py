@@ -36,7 +36,8 @@ from mdiff_jax.rl import rewards
 from mdiff_jax.training.run_dir import load_model
 
 STRATEGY_COLORS = {"base": "#607d8b", "aggressive": "#d62728", "conservative": "#1f77b4", "comfortable": "#2ca02c"}
-_EXTRA_COLORS = ("#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+_EXTRA_COLORS = ("#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#000080", "#556b2f",
+                 "#ff1493")  # ten: the trade-off sweep draws one line per GRPO variant
 EXPERT = "expert"
 EXPERT_COLOR = "black"
 PNG_SUFFIX, GIF_SUFFIX = ".png", ".gif"
