@@ -38,14 +38,8 @@ MICRO = {
     "figures": {"profile_scenes": 2},
 }
 # The sweep's reference is Table 3's explicit run (same head and GRPO config: its compilations are shared); the
-# other variant takes a step 100x as large.
-VARIANTS = {"grpo_tiny": {}, "big_steps": {"grpo": {"learning_rate": 0.1}}}
-
-
-def repro_config_grpo_rate() -> float:
-    from mdiff_jax.training.run_dir import load_config_file
-
-    return load_config_file(str(ROOT / repro_config().grpo_config)).grpo.learning_rate
+# other variant draws other rollout noise (the same programs, so it costs no compilation either).
+VARIANTS = {"grpo_tiny": {}, "other_noise": {"seed": 1}}
 
 
 def micro_config() -> ml_collections.ConfigDict:
@@ -110,12 +104,11 @@ def test_tradeoff_sweep_scores_each_variant(run):
     for points in sweep.values():
         assert list(points) == ["0", "1"] and [p["steps"] for p in points.values()] == [0, 1]
         assert set(points["1"]) >= {"avg_speed", "score", "jerk", "collision_rate", "offroad_rate", "reward"}
-    assert sweep["grpo_tiny"]["0"] == sweep["big_steps"]["0"]  # the transferred head, shared
+    assert sweep["grpo_tiny"]["0"] == sweep["other_noise"]["0"]  # the transferred head, shared
     # Each variant trains in its own run, with its overrides (the micro model's one-step groups are degenerate, so
-    # the points cannot tell the step sizes apart).
-    rates = {v: json.loads((workdir / "tradeoff" / v / "config.json").read_text())["grpo"]["learning_rate"]
-             for v in VARIANTS}
-    assert rates == {"grpo_tiny": repro_config_grpo_rate(), "big_steps": 0.1}
+    # the points cannot tell the variants apart).
+    seeds = {v: json.loads((workdir / "tradeoff" / v / "config.json").read_text())["seed"] for v in VARIANTS}
+    assert seeds == {"grpo_tiny": 0, "other_noise": 1}
     # The reference variant is Table 3's explicit run at epoch 1 (one step per epoch), trained again in its own
     # directory: the same GRPO run, bit for bit.
     assert sweep["grpo_tiny"]["1"]["avg_speed"] == results["table3"]["explicit"]["1"]["avg_speed"]
