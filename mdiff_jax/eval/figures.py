@@ -6,9 +6,9 @@
   paper's Fig. 4, two stacked panels), from :func:`strategy_profiles`, which uses the reward module's finite
   differences (:func:`mdiff_jax.rl.rewards.kinematics`, also behind the open-loop Table 1), so a figure, a reward and
   a table column measure the same speed and acceleration.
-* :func:`save_tradeoff_plot`: the reward-design trade-off of the paper's Table 3: the change of a head's mean speed
-  against its closed-loop score, one line per reward design, points labelled by GRPO epoch (from the table's
-  numbers, no model).
+* :func:`save_tradeoff_plot`: the reward-design trade-off of the paper's Table 3 (or the reproduction's sweep): the
+  change of a head's mean speed against its closed-loop score, one line per reward design (or GRPO variant), points
+  labelled by GRPO epoch (or step); from the table's numbers, no model.
 * :func:`save_rollout_filmstrip` / :func:`save_rollout_gif`: a closed-loop episode (:func:`simulate`,
   :func:`mdiff_jax.sim.rollout.make_rollout` with the model planning every step) as k frames or an animated GIF: the
   simulator's map, agents, the ego box, its driven path and the logged expert path.
@@ -225,20 +225,20 @@ def save_profiles_plot(result: Mapping[str, Mapping[str, np.ndarray]], path, dt:
 DESIGN_COLORS = {"explicit": "#d62728", "implicit": "#1f77b4"}
 
 
-def save_tradeoff_plot(table3: Mapping[str, Mapping[str, Mapping[str, float]]], path,
+def save_tradeoff_plot(curves: Mapping[str, Mapping[str, Mapping[str, float]]], path,
                        title: str | None = None, legend: str = "reward design (points: epoch)") -> None:
     """Behaviour shift (mean speed minus the first point's, m/s) against the closed-loop score, one line per reward
     design (or sweep variant), each point labelled with its GRPO epoch (or step).
 
     Args:
-      table3: ``{design: {"<epoch>": {"avg_speed", "score"}}}`` (``results.json``'s ``table3``, or its
-        ``tradeoff``: ``{variant: {"<steps>": ...}}``).
+      curves: ``{design: {"<epoch>": {"avg_speed", "score"}}}`` (``results.json``'s ``table3``), or its
+        ``tradeoff``: ``{variant: {"<steps>": ...}}``.
       path: the image file.
       title: default ``"Reward design trade-off"``.
       legend: the legend's title.
     """
     fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
-    for k, (design, points) in enumerate(table3.items()):
+    for k, (design, points) in enumerate(curves.items()):
         epochs = sorted(points, key=int)
         shift = np.array([points[e]["avg_speed"] - points[epochs[0]]["avg_speed"] for e in epochs])
         score = np.array([points[e]["score"] for e in epochs])

@@ -426,12 +426,12 @@ class Reproduction:
     def tradeoff(self, directory: Path) -> dict:
         t = self.config.tradeoff
         if not t.steps:
-            return {"rows": {}, "strategy": self.config.tradeoff_strategy}
+            return {"rows": {}}
         lengths = {str(n): n for n in sorted({0, *(int(n) for n in t.steps)})}
-        return {"rows": self.curves(directory, self.tradeoff_configs, lengths, int(t.num_scenarios)),
-                "strategy": self.config.tradeoff_strategy}
+        return {"rows": self.curves(directory, self.tradeoff_configs, lengths, int(t.num_scenarios))}
 
     def figures(self, directory: Path, table3: dict, tradeoff: dict) -> dict:
+        """The figures of ``table3``'s and ``tradeoff``'s rows and of the GRPO'd heads; returns {name: path}."""
         from mdiff_jax.data.loader import read_batch
         from mdiff_jax.eval import figures
         from mdiff_jax.eval.reproduce import PAPER
@@ -450,11 +450,12 @@ class Reproduction:
                                    title=f"Reward design trade-off, {self.config.table3_strategy} head (Table 3)")
         figures.save_tradeoff_plot(PAPER["table3"], paths["tradeoff_paper"],
                                    title="Reward design trade-off in the paper's Table 3 (nuPlan)")
-        if tradeoff["rows"]:
+        if tradeoff:
             paths["tradeoff_sweep"] = directory / "tradeoff_sweep.png"
-            figures.save_tradeoff_plot(tradeoff["rows"], paths["tradeoff_sweep"],
-                                       title=f"GRPO variants of the {tradeoff['strategy']} head: behaviour shift "
-                                             "against closed-loop score", legend="GRPO variant (points: steps)")
+            figures.save_tradeoff_plot(tradeoff, paths["tradeoff_sweep"],
+                                       title=f"GRPO variants of the {self.config.tradeoff_strategy} head: "
+                                             "behaviour shift against closed-loop score",
+                                       legend="GRPO variant (points: steps)")
         return {name: str(path) for name, path in paths.items()}
 
     # -- all -----------------------------------------------------------------------------------------------------
@@ -473,7 +474,7 @@ class Reproduction:
         table2 = self.stage("table2", self.table2)
         table3 = self.stage("table3", self.table3)
         tradeoff = self.stage("tradeoff", self.tradeoff)
-        figures = self.stage("figures", lambda d: self.figures(d, table3["rows"], tradeoff))
+        figures = self.stage("figures", lambda d: self.figures(d, table3["rows"], tradeoff["rows"]))
         results = {"table1": table1["rows"], "table2": table2["rows"], "table3": table3["rows"],
                    "tradeoff": tradeoff["rows"]}
         results["orderings"] = reproduce.orderings(results)
@@ -488,7 +489,7 @@ class Reproduction:
             "table3_strategy": self.config.table3_strategy,
             "table3_num_scenes": min(int(self.config.table3.num_scenes), len(self.data.eval)),
             "table3_num_scenarios": min(int(self.config.table3.num_scenarios), len(self.data.eval)),
-            "policy_epoch_steps": table3["policy_epoch_steps"], "tradeoff_strategy": tradeoff["strategy"],
+            "policy_epoch_steps": table3["policy_epoch_steps"], "tradeoff_strategy": self.config.tradeoff_strategy,
             "tradeoff_num_scenarios": min(int(self.config.tradeoff.num_scenarios), len(self.data.eval)),
             "pretrain": pre, "grpo": grpo["strategies"],
             "figures": figures, "stage_wall_s": dict(self.wall), "skipped_stages": list(self.skipped),
