@@ -8,6 +8,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from conftest import random_scene
 from mdiff_jax.data import io
@@ -56,3 +57,16 @@ def test_evaluate_open_loop_reports_every_head_and_the_expert(tmp_path):
     assert result["expert"]["ade"] == 0.0
     table = open_loop.table1_markdown(result)
     assert "| aggressive |" in table and "| expert |" in table
+
+
+def test_paired_ade_summary_compares_scene_by_scene():
+    model = np.array([1.0, 2.0, 3.0, 30.0])  # one heavy tail: the model's mean loses, its median and share win
+    cv = np.array([2.0, 3.0, 4.0, 5.0])
+    summary = open_loop.paired_ade_summary(model, cv)
+    assert summary["model"] == 9.0 and summary["constant_velocity"] == 3.5
+    assert summary["model_median"] == 2.5 and summary["constant_velocity_median"] == 3.5
+    assert summary["model_better_pct"] == 75.0 and summary["num_scenes"] == 4
+    difference = model - cv  # -1, -1, -1, 25
+    assert np.isclose(summary["difference_stderr"], np.std(difference, ddof=1) / 2.0)
+    with pytest.raises(ValueError, match=r"\(3,\) and \(4,\)"):
+        open_loop.paired_ade_summary(model[:3], cv)

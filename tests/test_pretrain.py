@@ -63,8 +63,10 @@ def straight(tmp_path_factory, micro_data):
 def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data, straight):
     summary = json.loads((straight / "summary.json").read_text())
     for key in ("final_loss", "steps", "wall_s", "examples_per_sec", "ade_model", "ade_constant_velocity",
+                "ade_model_median", "ade_constant_velocity_median", "ade_difference_stderr", "ade_model_better_pct",
                 "params_sha256"):
         assert key in summary, key
+    assert summary["ade_num_scenes"] > 0 and 0.0 <= summary["ade_model_better_pct"] <= 100.0
     assert summary["steps"] == 6 and len(summary["params_sha256"]) == 64
     records = [json.loads(line) for line in (straight / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6]

@@ -28,7 +28,8 @@ def displacement_errors(predicted_xy: jax.Array, expert_xy: jax.Array) -> tuple[
 
 def ego_ade(config, params, dataset: SceneDataset, batch_size: int = 16, seed: int = 0,
             strategy_id: int = 0) -> dict[str, float]:
-    """Mean ego ADE (metres) of the model's plan and of the constant-velocity baseline over ``dataset``.
+    """Ego ADE (metres) of the model's plan and of the constant-velocity baseline over ``dataset``
+    (:func:`paired_ade_summary` of the per-scene values).
 
     Scenes are taken in file order; a final partial batch is evaluated too. The initial noise of batch ``i`` is
     ``fold_in(key(seed), i)``, so the figure is reproducible.
@@ -43,9 +44,31 @@ def ego_ade(config, params, dataset: SceneDataset, batch_size: int = 16, seed: i
         model_ade.append(np.asarray(displacement_errors(trajectories[:, 0, :, :2], expert)[0]))
         cv = constant_velocity_plan(jnp.asarray(batch["ego_current_state"]), config.data.future_len)
         cv_ade.append(np.asarray(displacement_errors(cv, expert)[0]))
-    return {"model": float(np.concatenate(model_ade).mean()),
-            "constant_velocity": float(np.concatenate(cv_ade).mean()),
-            "num_scenes": len(dataset)}
+    return paired_ade_summary(np.concatenate(model_ade), np.concatenate(cv_ade))
+
+
+def paired_ade_summary(model_ade: np.ndarray, cv_ade: np.ndarray) -> dict[str, float]:
+    """Means, medians and the paired comparison of per-scene ADEs of the model and the constant-velocity baseline.
+
+    The per-scene errors are heavy-tailed (a few plans tens of metres off dominate a mean over 100 scenes), so the
+    mean alone says little about which planner is better: ``difference_stderr`` is the standard error of the mean
+    of the per-scene differences (model - baseline; a difference within about two of them is noise) and
+    ``model_better_pct`` the share of scenes where the model's ADE is the lower.
+
+    Returns:
+        ``{"model", "constant_velocity", "model_median", "constant_velocity_median", "difference_stderr",
+        "model_better_pct", "num_scenes"}``.
+    """
+    model_ade, cv_ade = np.asarray(model_ade, np.float64), np.asarray(cv_ade, np.float64)
+    if model_ade.shape != cv_ade.shape or model_ade.ndim != 1 or not len(model_ade):
+        raise ValueError(f"per-scene ADEs must be two equal non-empty vectors, got {model_ade.shape} and "
+                         f"{cv_ade.shape}")
+    difference = model_ade - cv_ade
+    stderr = float(difference.std(ddof=1) / np.sqrt(len(difference))) if len(difference) > 1 else float("nan")
+    return {"model": float(model_ade.mean()), "constant_velocity": float(cv_ade.mean()),
+            "model_median": float(np.median(model_ade)), "constant_velocity_median": float(np.median(cv_ade)),
+            "difference_stderr": stderr, "model_better_pct": float(100.0 * np.mean(difference < 0)),
+            "num_scenes": len(model_ade)}
 
 
 # Paper Table 1 columns (speed bins: low 0-10, mid 10-20, high > 20 m/s), plus accuracy and safety of the plan.

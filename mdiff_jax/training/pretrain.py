@@ -223,6 +223,12 @@ def train_and_evaluate(config, workdir) -> dict:
         "examples_per_sec": (int(state["step"]) - start_step) * global_batch / max(wall, 1e-9),
         "ade_model": ade["model"],
         "ade_constant_velocity": ade["constant_velocity"],
+        # The per-scene errors are heavy-tailed: whether the two means differ needs the paired figures.
+        "ade_model_median": ade["model_median"],
+        "ade_constant_velocity_median": ade["constant_velocity_median"],
+        "ade_difference_stderr": ade["difference_stderr"],
+        "ade_model_better_pct": ade["model_better_pct"],
+        "ade_num_scenes": ade["num_scenes"],
         "params_sha256": ckpt.tree_sha256(state["ema_params"], state["params"]),
         "num_devices": mesh.size,
         "resumed_from_step": start_step if resuming else None,
