@@ -119,8 +119,8 @@ def find_synthetic(run_dirs, name: str, num: int, seed: int, data_config) -> Pat
     from mdiff_jax.config import data_config as layout_fields
 
     layout = {k: data_config[k] for k in layout_fields()}
-    for run_dir in run_dirs:
-        candidate = Path(run_dir) / "data" / name
+    for directory in run_dirs:
+        candidate = Path(directory) / "data" / name
         try:
             made = json.loads((candidate / "summary.json").read_text())
         except (OSError, json.JSONDecodeError):
