@@ -107,8 +107,11 @@ def test_tradeoff_sweep_scores_each_variant(run):
     assert sweep["grpo_tiny"]["0"] == sweep["other_noise"]["0"]  # the transferred head, shared
     # Each variant trains in its own run, with its overrides (the micro model's one-step groups are degenerate, so
     # the points cannot tell the variants apart).
+    from mdiff_jax.training.run_dir import load_config_file
+
+    file_seed = load_config_file(str(ROOT / repro_config().grpo_config)).seed
     seeds = {v: json.loads((workdir / "tradeoff" / v / "config.json").read_text())["seed"] for v in VARIANTS}
-    assert seeds == {"grpo_tiny": 0, "other_noise": 1}
+    assert seeds == {"grpo_tiny": file_seed, "other_noise": 1} and file_seed != 1
     # The reference variant is Table 3's explicit run at epoch 1 (one step per epoch), trained again in its own
     # directory: the same GRPO run, bit for bit.
     assert sweep["grpo_tiny"]["1"]["avg_speed"] == results["table3"]["explicit"]["1"]["avg_speed"]
