@@ -3,7 +3,7 @@
     python -m experiments.reproduce --config=experiments/configs/repro_cpu.py --workdir=runs/repro [--quick]
 
 The shared settings are top-level fields; the sizes are in two blocks of the same shape, ``full`` (61 minutes from
-nothing on a 2-core VM, session 6) and ``quick`` (``--quick``: a pipeline check, 20-30 minutes, mostly the
+nothing on a 2-core VM, session 6) and ``quick`` (``--quick``: a pipeline check, 18-30 minutes, mostly the
 pre-training). Override a size in the block the run uses, e.g. ``--config.quick.table2.num_scenarios=4``. The
 pre-training and GRPO hyper-parameters are those of ``pretrain_config`` and ``grpo_config`` (``tiny`` and
 ``grpo_tiny``); a block's ``pretrain`` / ``grpo`` entries are overrides of those files' fields (a field they do not
