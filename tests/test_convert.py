@@ -116,6 +116,13 @@ def test_wrong_config_fails_loudly(state_dict):
         convert.params_from_state_dict(state_dict, get_base_config())
 
 
+def test_ego_status_config_is_refused(state_dict):
+    config = CFG.copy_and_resolve_references()
+    config.model.ego_status = True
+    with pytest.raises(ValueError, match="ego_status"):
+        convert.params_from_state_dict(state_dict, config)
+
+
 def test_load_state_dict_formats(tmp_path, state_dict):
     path = tmp_path / "weights.npz"
     np.savez(path, **state_dict)

@@ -464,3 +464,31 @@ def test_paper_residuals_switch(params, encoded):
     paper_mode = jax.jit(lambda p: network.trunk_forward(p, paper, cond, x_t, t).features)(zeroed)
     np.testing.assert_array_equal(np.asarray(reference_mode), 0.0)
     assert np.abs(np.asarray(paper_mode)).min() > 0
+
+
+def test_ego_status_switch(params, scenes):
+    """Off (the reference), the ego's motion channels of ego_current_state change nothing; on, they change the
+    global condition and the plan, through parameters of the trunk only."""
+    moved = {**scenes, "ego_current_state": scenes["ego_current_state"].copy()}
+    moved["ego_current_state"][:, 4:] += 0.5
+    x_t, t = noisy_trajectories(), jnp.array([0.5, 0.5])
+    with_status = CFG.copy_and_resolve_references()
+    with_status.model.ego_status = True
+    status_params = network.random_params(with_status, seed=1)
+    added = set(traverse_util.flatten_dict(status_params)) - set(traverse_util.flatten_dict(params))
+    assert added and all(p[:3] == ("decoder", "trunk", "ego_status_embedding") for p in added)
+
+    def denoised(config, p, scene):
+        enc = network.encode(p, config, scene)
+        cond = network.precompute_condition(p, config, enc)
+        return cond.route_encoding, network.denoise(p, config, cond, x_t, t, 0)
+
+    for config, p, changes in ((CFG, params, False), (with_status, status_params, True)):
+        run = jax.jit(functools.partial(denoised, config))
+        (route_a, out_a), (route_b, out_b) = run(p, scenes), run(p, moved)
+        route_diff = float(jnp.abs(route_a - route_b).max())
+        out_diff = float(jnp.abs(out_a - out_b).max())
+        if changes:
+            assert route_diff > 1e-3 and out_diff > 1e-3
+        else:
+            assert route_diff == 0.0 and out_diff == 0.0

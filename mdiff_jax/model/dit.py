@@ -4,8 +4,8 @@ The reference ``DiT`` is split into a shared **trunk** (:class:`DiTTrunk`: route
 pre-projection, agent embedding, DiT blocks) and the output **head** (:class:`FinalLayer`), because M-Diffusion
 Planner gives every driving strategy its own head on a shared trunk.
 
-The trunk also separates what does not depend on the diffusion time (:meth:`DiTTrunk.condition`: the route encoding
-and every block's cross-attention keys/values of the encoder tokens), what depends on t only
+The trunk also separates what does not depend on the diffusion time (:meth:`DiTTrunk.condition`: the route encoding,
+plus the ego-status embedding where ``ego_status`` is on, and every block's cross-attention keys/values of the encoder tokens), what depends on t only
 (:meth:`DiTTrunk.step_condition`: y and the adaLN modulations, which a sampler with a known time grid can compute
 for all its steps at once) and the token path (:meth:`DiTTrunk.__call__`). The reference recomputes everything inside
 every network evaluation; precomputing is exact in eval mode.
@@ -31,6 +31,8 @@ PREPROJ_HIDDEN = 512
 TIME_FREQUENCY_DIM = 256
 TIME_MAX_PERIOD = 10000.0
 FINAL_LAYER_EXPANSION = 4  # final_layer.proj hidden = 4 * hidden_dim, independent of mlp_ratio
+# ego_current_state channels the optional ego-status embedding reads: vx, vy, ax, ay, steering, yaw rate.
+EGO_STATUS_CHANNELS = slice(4, 10)
 
 
 def modulate(x: jax.Array, shift: jax.Array, scale: jax.Array) -> jax.Array:
@@ -176,6 +178,10 @@ class DiTTrunk(nn.Module):
         route_dropout_rate: ``encoder_drop_path_rate`` (the reference builds the RouteEncoder with it).
         paper_residuals: See :class:`DiTBlock`.
         route_mixer_tokens, route_mixer_channels, preproj_hidden: widths the reference hard-codes (32, 64, 512).
+        ego_status: Not in the reference (``config.model.ego_status``): an Mlp(D, D) embedding of the ego's
+            normalised motion state (:data:`EGO_STATUS_CHANNELS`) is added to the route encoding, so it reaches
+            every block's and every head's adaLN condition. The reference's planner sees only the ego's pose and
+            must infer its speed from the scene.
     """
 
     hidden_dim: int
@@ -188,6 +194,7 @@ class DiTTrunk(nn.Module):
     route_mixer_tokens: int = ROUTE_MIXER_TOKENS
     route_mixer_channels: int = ROUTE_MIXER_CHANNELS
     preproj_hidden: int = PREPROJ_HIDDEN
+    ego_status: bool = False
 
     def setup(self):
         d = self.hidden_dim
@@ -196,24 +203,30 @@ class DiTTrunk(nn.Module):
         self.agent_embedding = nn.Embed(2, d, embedding_init=embedding_normal)
         self.preproj = Mlp(self.preproj_hidden, d)
         self.t_embedder = TimestepEmbedder(d)
+        if self.ego_status:
+            self.ego_status_embedding = Mlp(d, d, approximate_gelu=True)
         self.blocks = [
             DiTBlock(d, self.num_heads, self.mlp_ratio, self.attention_dropout_rate, self.paper_residuals)
             for _ in range(self.depth)
         ]
 
-    def condition(self, route_lanes: jax.Array, encoding: jax.Array, train: bool = False):
+    def condition(self, route_lanes: jax.Array, encoding: jax.Array, ego_state: jax.Array, train: bool = False):
         """The time-independent part of a DiT call.
 
         Args:
             route_lanes: [B, R, V, 12] normalised route lanes.
             encoding: [B, T, D] encoder tokens (cross-attention context, attended unmasked).
+            ego_state: [B, 10] normalised ``ego_current_state`` (read only with ``ego_status``).
             train: Route-encoder dropout on.
 
         Returns:
             (route_encoding [B, D], tuple over blocks of cross-attention (keys [B, H, hd, T], values [B, H, T, hd])).
+            With ``ego_status`` the route encoding includes the ego-status embedding.
         """
         route_encoding = self.route_encoder(route_lanes, train)
         self.sow("intermediates", "route_encoding", route_encoding)
+        if self.ego_status:
+            route_encoding = route_encoding + self.ego_status_embedding(ego_state[:, EGO_STATUS_CHANNELS])
         return route_encoding, tuple(block.cross_key_value(encoding) for block in self.blocks)
 
     def step_condition(self, t: jax.Array, route_encoding: jax.Array) -> tuple[jax.Array, tuple]:
@@ -260,9 +273,9 @@ class DiTTrunk(nn.Module):
             self.sow("intermediates", "block_outputs", x)
         return x
 
-    def init_all(self, trajectories, t, route_lanes, encoding, key_padding_mask):
+    def init_all(self, trajectories, t, route_lanes, encoding, ego_state, key_padding_mask):
         """Touches every parameter once (used only to build the parameter tree)."""
-        route_encoding, cross_key_values = self.condition(route_lanes, encoding)
+        route_encoding, cross_key_values = self.condition(route_lanes, encoding, ego_state)
         _, modulations = self.step_condition(t, route_encoding)
         return self(trajectories, modulations, cross_key_values, key_padding_mask)
 

@@ -54,6 +54,8 @@ class EncoderOutput:
         current_states: [B, P, 4] normalised (x, y, cos, sin): ego, then the first P - 1 neighbours.
         neighbor_current_mask: [B, P - 1] bool, True = neighbour slot empty (current state all zero).
         route_lanes: [B, R, V, 12] normalised route lanes (the decoder's route encoder input).
+        ego_state: [B, 10] normalised ``ego_current_state``; the decoder reads its motion channels only with
+            ``config.model.ego_status`` (None where the scene has none, which that setting then refuses).
     """
 
     encoding: jax.Array
@@ -61,6 +63,7 @@ class EncoderOutput:
     current_states: jax.Array
     neighbor_current_mask: jax.Array
     route_lanes: jax.Array
+    ego_state: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -70,7 +73,8 @@ class DecoderCondition:
     Every array has the batch axis first (so a condition can be tiled along it, e.g. for one solver per head).
 
     Attributes:
-        route_encoding: [B, D] RouteEncoder output (zero for scenes without a route).
+        route_encoding: [B, D] RouteEncoder output (zero for scenes without a route), plus the ego-status
+            embedding with ``config.model.ego_status``.
         cross_key_values: Per DiT block, the cross-attention keys [B, H, hd, T] and values [B, H, T, hd] of the
             encoder tokens.
         self_attn_mask: [B, P] bool, True = invalid agent (DiT self-attention key padding; the ego is never masked).
@@ -157,6 +161,7 @@ def build_trunk(config) -> DiTTrunk:
         route_mixer_tokens=int(m.route_mixer_tokens),
         route_mixer_channels=int(m.route_mixer_channels),
         preproj_hidden=int(m.preproj_hidden),
+        ego_status=bool(m.get("ego_status", False)),
     )
 
 
@@ -193,6 +198,7 @@ def _module_param_shapes(config) -> dict:
             jnp.ones((1,), f32),
             scene["route_lanes"],
             jnp.zeros((1, tokens, hidden), f32),
+            scene["ego_current_state"],
             jnp.zeros((1, agents), bool),
             method=DiTTrunk.init_all,
         )
@@ -452,6 +458,7 @@ def encode(
         current_states=jnp.concatenate([ego, neighbors], axis=1),
         neighbor_current_mask=~jnp.any(neighbors != 0, axis=-1),
         route_lanes=jnp.asarray(scene["route_lanes"]),
+        ego_state=jnp.asarray(scene["ego_current_state"]),
     )
     if return_intermediates:
         return out, _flatten_intermediates(state["intermediates"])
@@ -487,8 +494,14 @@ def precompute_condition(
     """
     trunk = build_trunk(config)
     variables = {"params": params["decoder"]["trunk"]}
+    ego_state = enc.ego_state
+    if ego_state is None:
+        if trunk.ego_status:
+            raise ValueError("config.model.ego_status is on but the EncoderOutput has no ego_state")
+        ego_state = jnp.zeros((enc.encoding.shape[0], int(config.data.ego_state_dim)), enc.encoding.dtype)
     route_encoding, cross_key_values = trunk.apply(
-        variables, enc.route_lanes, enc.encoding, train, method=DiTTrunk.condition, rngs=_dropout_rngs(train, rng)
+        variables, enc.route_lanes, enc.encoding, ego_state, train, method=DiTTrunk.condition,
+        rngs=_dropout_rngs(train, rng)
     )
     batch = route_encoding.shape[0]
     ego_valid = jnp.zeros((batch, 1), bool)
