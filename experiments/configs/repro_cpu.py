@@ -2,9 +2,9 @@
 
     python -m experiments.reproduce --config=experiments/configs/repro_cpu.py --workdir=runs/repro [--quick]
 
-The shared settings are top-level fields; the sizes are in two blocks of the same shape, ``full`` (61 minutes from
-nothing on a 2-core VM, session 6) and ``quick`` (``--quick``: a pipeline check, 18-30 minutes, mostly the
-pre-training). Override a size in the block the run uses, e.g. ``--config.quick.table2.num_scenarios=4``. The
+The shared settings are top-level fields; the sizes are in two blocks of the same shape, ``full`` (about an hour
+from nothing on a 2-core VM) and ``quick`` (``--quick``: a pipeline check, 12 minutes from nothing on that VM in
+session 7, half of it the pre-training). Override a size in the block the run uses, e.g. ``--config.quick.table2.num_scenarios=4``. The
 pre-training and GRPO hyper-parameters are those of ``pretrain_config`` and ``grpo_config`` (``tiny`` and
 ``grpo_tiny``); a block's ``pretrain`` / ``grpo`` entries are overrides of those files' fields (a field they do not
 have is an error).
@@ -60,7 +60,9 @@ def get_config():
     # epochs of grpo.steps_per_epoch steps each (0 = the transferred head); its closed loop is table2's (non-reactive,
     # num_steps, plan_interval, batch_size).
     c.full = _profile(
-        pretrain={"data": {"num_eval": 500}},  # tiny's 2,000 scenes and 2,000 steps; 500 held out (Table 3's 500)
+        # tiny's 2,000 scenes, twice its 1,000 steps (ADE 3.09 m against 4.03 on the 500; session 7); 500 held out
+        # (Table 3's 500).
+        pretrain={"data": {"num_eval": 500}, "train": {"num_steps": 2000}},
         grpo={},  # grpo_tiny as it is: 40 steps per strategy
         table1={"num_scenes": 500, "batch_size": 16},
         table2={"num_scenarios": 100, "num_steps": 149, "plan_interval": 5, "batch_size": 20,
@@ -69,8 +71,8 @@ def get_config():
         tradeoff={"steps": (10, 20, 40), "num_scenes": 500, "num_scenarios": 100},
         figures={"profile_scenes": 64},
     )
-    # quick: the README's tiny pre-training as it is (about 10 of the 20 minutes: a shorter one leaves a model whose
-    # heads GRPO cannot separate), grpo_tiny's 40 steps per head, and small evaluation sets.
+    # quick: the README's tiny pre-training as it is (6 of the 12 minutes from nothing on a 2-core VM, session 7),
+    # grpo_tiny's 40 steps per head, and small evaluation sets.
     c.quick = _profile(
         pretrain={},
         grpo={"eval": {"sde_samples": 0}},

@@ -10,6 +10,7 @@ def get_config():
     c.model.encoder_depth = 2
     c.model.decoder_depth = 2
     c.model.num_heads = 4
+    c.model.ego_status = True  # as tiny: synthetic scenes say too little about the ego's speed (BUILD_NOTES, Model)
     c.data.num_synthetic = 8000
     c.data.num_eval = 400
     c.train.batch_size = 64

@@ -20,15 +20,20 @@ def get_config():
     c.model.route_mixer_tokens = 16
     c.model.route_mixer_channels = 32
     c.model.preproj_hidden = 128
+    # The decoder also reads the ego's velocity and acceleration (not in the reference; model.ego_status). Synthetic
+    # scenes say too little about the ego's own speed: without it, 2,000 steps give ADE 6.84 m against constant
+    # velocity's 6.49 m on 500 held-out scenes; with it, 1,000 steps give 4.03 m (BUILD_NOTES, Training, session 7).
+    c.model.ego_status = True
     # The nearest 40 lanes and 16 neighbours (synthetic scenes average 36 lanes within 100 m and 28 agents): the
     # encoder's cost is linear in the slots, and every slot is computed, padded or not.
     c.data.lane_num = 40
     c.data.agent_num = 16
     c.data.num_synthetic = 2000
     c.data.num_eval = 100
-    # 2,000 steps of 16 beat 1,000 of 32 (same scenes seen): ADE 5.44 m vs 6.54 m (constant velocity 6.73 m).
+    # More steps of 16 beat fewer of 32 (session 2). 1,000 steps keep the run within 10 minutes on 2 cores; the ADE
+    # on 500 held-out scenes is still falling there (4.03 m; 3.09 m at 2,000).
     c.train.batch_size = 16
-    c.train.num_steps = 2000
+    c.train.num_steps = 1000
     c.train.learning_rate = 1e-3
     c.train.warmup_epochs = 2
     c.train.ema_decay = 0.99  # a 100-step horizon: 0.999 would leave a seventh of the initial weights after 2,000 steps
