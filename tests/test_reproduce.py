@@ -144,6 +144,19 @@ def test_the_orderings_are_computed():
     assert not {c["claim"]: c["holds"] for c in reproduce.orderings(flipped)}[list(holds)[3]]
 
 
+def test_a_score_margin_below_one_scenario_is_flagged_as_noise():
+    results = json.loads(json.dumps({k: reproduce.PAPER[k] for k in ("table1", "table3")}))
+    assert "within_noise" not in reproduce.orderings(results)[3]  # no scenario count, no noise estimate
+    results["meta"] = {"table3_num_scenarios": 8}  # one scenario = 12.5 points
+    explicit, implicit = results["table3"]["explicit"], results["table3"]["implicit"]
+    for fall, noisy in ((0.08, True), (20.0, False)):
+        explicit["20"]["score"] = explicit["0"]["score"] - fall
+        implicit["20"]["score"] = implicit["0"]["score"]
+        claim = reproduce.orderings(results)[3]
+        assert claim["holds"] and claim["within_noise"] is noisy
+        assert ("within noise" in reproduce.results_markdown(results)) is noisy
+
+
 def _sweep_points(*points):
     return {str(steps): {"avg_speed": speed, "score": score} for steps, speed, score in points}
 

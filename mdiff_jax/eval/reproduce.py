@@ -99,6 +99,8 @@ def orderings(results: dict) -> list[dict]:
     the lowest (Table 1); with explicit rewards the Table 3 head's speed falls more, and its score falls more, than
     with implicit ones (first to last epoch). A Table 3 claim needs the explicit fall to be a fall (> 0): when
     neither design costs any score, "explicit costs more" does not hold, whatever the noise between two gains.
+    Where ``results['meta']`` gives Table 3's number of scenarios N, the score claim also has ``within_noise``:
+    True when its margin is less than one scenario's full swing, 100 / N points (a lower bound on the noise).
     """
     out = []
     t1 = results.get("table1", {})
@@ -120,9 +122,16 @@ def orderings(results: dict) -> list[dict]:
         out.append({"claim": "Table 3: explicit rewards lower the average speed more than implicit ones",
                     "holds": ev > max(iv, 0.0),
                     "detail": f"speed decrease {span}: explicit {ev:.4f}, implicit {iv:.4f} m/s"})
-        out.append({"claim": "Table 3: explicit rewards cost more closed-loop score than implicit ones",
-                    "holds": es > max(is_, 0.0),
-                    "detail": f"score decrease {span}: explicit {es:.2f}, implicit {is_:.2f}"})
+        score_claim = {"claim": "Table 3: explicit rewards cost more closed-loop score than implicit ones",
+                       "holds": es > max(is_, 0.0),
+                       "detail": f"score decrease {span}: explicit {es:.2f}, implicit {is_:.2f}"}
+        scenarios = results.get("meta", {}).get("table3_num_scenarios")
+        if scenarios:
+            one_scenario = 100.0 / scenarios
+            margin = es - max(is_, 0.0)
+            score_claim["within_noise"] = bool(abs(margin) < one_scenario)
+            score_claim["detail"] += f"; margin {margin:.2f}, one scenario of {scenarios} = {one_scenario:.2f}"
+        out.append(score_claim)
     return out
 
 
@@ -260,5 +269,7 @@ def results_markdown(results: dict) -> str:
         lines.append("")
     lines += ["## Orderings checked", ""]
     for check in results.get("orderings", orderings(results)):
-        lines.append(f"- {check['claim']}: **{'holds' if check['holds'] else 'does not hold'}** ({check['detail']})")
+        noise = ", within noise" if check.get("within_noise") else ""
+        verdict = "holds" if check["holds"] else "does not hold"
+        lines.append(f"- {check['claim']}: **{verdict}{noise}** ({check['detail']})")
     return "\n".join(lines) + "\n"
