@@ -5,9 +5,9 @@ pre-projection, agent embedding, DiT blocks) and the output **head** (:class:`Fi
 Planner gives every driving strategy its own head on a shared trunk.
 
 The trunk also separates what does not depend on the diffusion time (:meth:`DiTTrunk.condition`: the route encoding,
-plus the ego-status embedding where ``ego_status`` is on, and every block's cross-attention keys/values of the encoder tokens), what depends on t only
-(:meth:`DiTTrunk.step_condition`: y and the adaLN modulations, which a sampler with a known time grid can compute
-for all its steps at once) and the token path (:meth:`DiTTrunk.__call__`). The reference recomputes everything inside
+plus the ego-status embedding where ``ego_status`` is on, and every block's cross-attention keys/values of the
+encoder tokens), what depends on t only (:meth:`DiTTrunk.step_condition`: y and the adaLN modulations, which a
+sampler with a known time grid can compute for all its steps at once) and the token path (:meth:`DiTTrunk.__call__`). The reference recomputes everything inside
 every network evaluation; precomputing is exact in eval mode.
 
 Tokens are whole agent trajectories: each of the P = 1 + M agents is one token of (1 + future_len) x 4 values.
