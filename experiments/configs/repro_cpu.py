@@ -60,9 +60,9 @@ def get_config():
     # epochs of grpo.steps_per_epoch steps each (0 = the transferred head); its closed loop is table2's (non-reactive,
     # num_steps, plan_interval, batch_size).
     c.full = _profile(
-        # tiny's 2,000 scenes, twice its 1,000 steps (ADE 3.09 m against 4.03 on the 500; session 7); 500 held out
-        # (Table 3's 500).
-        pretrain={"data": {"num_eval": 500}, "train": {"num_steps": 2000}},
+        # tiny as it is (2,000 scenes, 1,000 steps), 500 held out (Table 3's 500). Pre-training 2,000 steps (ADE 3.09 m
+        # against 4.03) left GRPO's 40 steps unable to move the heads: every held-out reward fell (session 7).
+        pretrain={"data": {"num_eval": 500}},
         grpo={},  # grpo_tiny as it is: 40 steps per strategy
         table1={"num_scenes": 500, "batch_size": 16},
         table2={"num_scenarios": 100, "num_steps": 149, "plan_interval": 5, "batch_size": 20,
