@@ -54,8 +54,8 @@ def model_config() -> ml_collections.ConfigDict:
     # True: the paper's Eq. 7 form, x = x + MHCA(x, Q_f); x = x + FFN(x).
     c.paper_residuals = False
     # False: the reference, whose planner never sees the ego's own motion (it infers the speed from the scene).
-    # True: the decoder's global condition also embeds the ego's velocity, acceleration, steering and yaw rate
-    # (ego_current_state[4:10]); see EGO_STATUS_CHANNELS in model/dit.py. Reference weights load only with False.
+    # True: the decoder's global condition also embeds the ego's velocity (ego_current_state[4:6]; see
+    # EGO_STATUS_CHANNELS in model/dit.py). Reference weights load only with False.
     c.ego_status = False
     return c
 

@@ -467,10 +467,13 @@ def test_paper_residuals_switch(params, encoded):
 
 
 def test_ego_status_switch(params, scenes):
-    """Off (the reference), the ego's motion channels of ego_current_state change nothing; on, they change the
-    global condition and the plan, through parameters of the trunk only."""
-    moved = {**scenes, "ego_current_state": scenes["ego_current_state"].copy()}
-    moved["ego_current_state"][:, 4:] += 0.5
+    """Off (the reference), no channel after the pose changes anything; on, the velocity changes the global condition
+    and the plan, through parameters of the trunk only, and the acceleration, steering and yaw rate still do not."""
+    def shifted(channels):
+        moved = {**scenes, "ego_current_state": scenes["ego_current_state"].copy()}
+        moved["ego_current_state"][:, channels] += 0.5
+        return moved
+
     x_t, t = noisy_trajectories(), jnp.array([0.5, 0.5])
     with_status = CFG.copy_and_resolve_references()
     with_status.model.ego_status = True
@@ -483,9 +486,11 @@ def test_ego_status_switch(params, scenes):
         cond = network.precompute_condition(p, config, enc)
         return cond.route_encoding, network.denoise(p, config, cond, x_t, t, 0)
 
-    for config, p, changes in ((CFG, params, False), (with_status, status_params, True)):
+    cases = ((CFG, params, slice(4, 10), False), (with_status, status_params, slice(4, 6), True),
+             (with_status, status_params, slice(6, 10), False))
+    for config, p, channels, changes in cases:
         run = jax.jit(functools.partial(denoised, config))
-        (route_a, out_a), (route_b, out_b) = run(p, scenes), run(p, moved)
+        (route_a, out_a), (route_b, out_b) = run(p, scenes), run(p, shifted(channels))
         route_diff = float(jnp.abs(route_a - route_b).max())
         out_diff = float(jnp.abs(out_a - out_b).max())
         if changes:

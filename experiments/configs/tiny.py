@@ -20,9 +20,9 @@ def get_config():
     c.model.route_mixer_tokens = 16
     c.model.route_mixer_channels = 32
     c.model.preproj_hidden = 128
-    # The decoder also reads the ego's velocity and acceleration (not in the reference; model.ego_status). Synthetic
+    # The decoder also reads the ego's velocity (not in the reference; model.ego_status). Synthetic
     # scenes say too little about the ego's own speed: without it, 2,000 steps give ADE 6.84 m against constant
-    # velocity's 6.49 m on 500 held-out scenes; with it, 1,000 steps give 4.03 m (BUILD_NOTES, Training, session 7).
+    # velocity's 6.49 m on 500 held-out scenes; with it, 1,000 steps give 4.56 m (BUILD_NOTES, Training, session 7).
     c.model.ego_status = True
     # The nearest 40 lanes and 16 neighbours (synthetic scenes average 36 lanes within 100 m and 28 agents): the
     # encoder's cost is linear in the slots, and every slot is computed, padded or not.
@@ -31,7 +31,7 @@ def get_config():
     c.data.num_synthetic = 2000
     c.data.num_eval = 100
     # More steps of 16 beat fewer of 32 (session 2). 1,000 steps keep the run within 10 minutes on 2 cores; the ADE
-    # on 500 held-out scenes is still falling there (4.03 m; 3.09 m at 2,000).
+    # is still falling there, but GRPO's recipe moved a 2,000-step model less (BUILD_NOTES, Results, session 7).
     c.train.batch_size = 16
     c.train.num_steps = 1000
     c.train.learning_rate = 1e-3

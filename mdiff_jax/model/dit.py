@@ -7,8 +7,8 @@ Planner gives every driving strategy its own head on a shared trunk.
 The trunk also separates what does not depend on the diffusion time (:meth:`DiTTrunk.condition`: the route encoding,
 plus the ego-status embedding where ``ego_status`` is on, and every block's cross-attention keys/values of the
 encoder tokens), what depends on t only (:meth:`DiTTrunk.step_condition`: y and the adaLN modulations, which a
-sampler with a known time grid can compute for all its steps at once) and the token path (:meth:`DiTTrunk.__call__`). The reference recomputes everything inside
-every network evaluation; precomputing is exact in eval mode.
+sampler with a known time grid can compute for all its steps at once) and the token path (:meth:`DiTTrunk.__call__`).
+The reference recomputes everything inside every network evaluation; precomputing is exact in eval mode.
 
 Tokens are whole agent trajectories: each of the P = 1 + M agents is one token of (1 + future_len) x 4 values.
 """
@@ -31,8 +31,10 @@ PREPROJ_HIDDEN = 512
 TIME_FREQUENCY_DIM = 256
 TIME_MAX_PERIOD = 10000.0
 FINAL_LAYER_EXPANSION = 4  # final_layer.proj hidden = 4 * hidden_dim, independent of mlp_ratio
-# ego_current_state channels the optional ego-status embedding reads: vx, vy, ax, ay, steering, yaw rate.
-EGO_STATUS_CHANNELS = slice(4, 10)
+# ego_current_state channels the optional ego-status embedding reads: the velocity vx, vy. Not the acceleration,
+# steering or yaw rate: in closed loop those come back from the tracker that follows the last plan, and reading them
+# cut the tiny model's closed-loop score from 12 to 4 (comfort 0.96 -> 0.23; BUILD_NOTES, Model).
+EGO_STATUS_CHANNELS = slice(4, 6)
 
 
 def modulate(x: jax.Array, shift: jax.Array, scale: jax.Array) -> jax.Array:
@@ -179,7 +181,7 @@ class DiTTrunk(nn.Module):
         paper_residuals: See :class:`DiTBlock`.
         route_mixer_tokens, route_mixer_channels, preproj_hidden: widths the reference hard-codes (32, 64, 512).
         ego_status: Not in the reference (``config.model.ego_status``): an Mlp(D, D) embedding of the ego's
-            normalised motion state (:data:`EGO_STATUS_CHANNELS`) is added to the route encoding, so it reaches
+            normalised velocity (:data:`EGO_STATUS_CHANNELS`) is added to the route encoding, so it reaches
             every block's and every head's adaLN condition. The reference's planner sees only the ego's pose and
             must infer its speed from the scene.
     """

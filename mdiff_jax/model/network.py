@@ -54,7 +54,7 @@ class EncoderOutput:
         current_states: [B, P, 4] normalised (x, y, cos, sin): ego, then the first P - 1 neighbours.
         neighbor_current_mask: [B, P - 1] bool, True = neighbour slot empty (current state all zero).
         route_lanes: [B, R, V, 12] normalised route lanes (the decoder's route encoder input).
-        ego_state: [B, 10] normalised ``ego_current_state``; the decoder reads its motion channels only with
+        ego_state: [B, 10] normalised ``ego_current_state``; the decoder reads its velocity channels only with
             ``config.model.ego_status`` (None where the scene has none, which that setting then refuses).
     """
 
