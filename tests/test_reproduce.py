@@ -90,6 +90,7 @@ def test_results_json_has_the_three_tables(run):
     assert results["table3"]["implicit"]["2"] != results["table3"]["implicit"]["1"]
     assert [c["claim"] for c in results["orderings"]] == [c["claim"] for c in reproduce.orderings(reproduce.PAPER)]
     assert all(isinstance(c["holds"], bool) for c in results["orderings"])
+    assert isinstance(results["orderings"][3]["within_noise"], bool)  # the run's scenario count reached the check
     meta = results["meta"]
     assert meta["profile"] == "full" and meta["policy_epoch_steps"] == 1 and meta["skipped_stages"] == []
     assert set(meta["stage_wall_s"]) == set(reproduce_run.STAGES)

@@ -477,12 +477,8 @@ class Reproduction:
         figures = self.stage("figures", lambda d: self.figures(d, table3["rows"], tradeoff["rows"]))
         results = {"table1": table1["rows"], "table2": table2["rows"], "table3": table3["rows"],
                    "tradeoff": tradeoff["rows"]}
-        results["orderings"] = reproduce.orderings(results)
-        if results["tradeoff"]:
-            results["tradeoff_ranking"] = reproduce.tradeoff_ranking(results["tradeoff"],
-                                                                     self.config.tradeoff_reference)
         t2 = self.config.table2
-        results["meta"] = {
+        meta = {
             "profile": self.config.profile, "strategies": list(self.config.strategies),
             "table1_num_scenes": table1["num_scenes"], "table2_num_scenarios": table2["num_scenarios"],
             "table2_num_steps": int(t2.num_steps), "table2_plan_interval": int(t2.plan_interval),
@@ -495,6 +491,11 @@ class Reproduction:
             "figures": figures, "stage_wall_s": dict(self.wall), "skipped_stages": list(self.skipped),
             "wall_s": time.perf_counter() - start,
         }
+        results["orderings"] = reproduce.orderings({**results, "meta": meta})  # the meta gives the noise scale
+        if results["tradeoff"]:
+            results["tradeoff_ranking"] = reproduce.tradeoff_ranking(results["tradeoff"],
+                                                                     self.config.tradeoff_reference)
+        results["meta"] = meta
         write_json_atomic(self.workdir / RESULTS_JSON, results, sort_keys=False)
         results = json.loads((self.workdir / RESULTS_JSON).read_text())
         (self.workdir / RESULTS_MD).write_text(reproduce.results_markdown(results))
