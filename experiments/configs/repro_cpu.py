@@ -4,10 +4,10 @@
 
 The shared settings are top-level fields; the sizes are in two blocks of the same shape, ``full`` (about an hour
 from nothing on a 2-core VM) and ``quick`` (``--quick``: a pipeline check, 12 minutes from nothing on that VM in
-session 7, half of it the pre-training). Override a size in the block the run uses, e.g. ``--config.quick.table2.num_scenarios=4``. The
-pre-training and GRPO hyper-parameters are those of ``pretrain_config`` and ``grpo_config`` (``tiny`` and
-``grpo_tiny``); a block's ``pretrain`` / ``grpo`` entries are overrides of those files' fields (a field they do not
-have is an error).
+session 7, half of it the pre-training). Override a size in the block the run uses, e.g.
+``--config.quick.table2.num_scenarios=4``. The pre-training and GRPO hyper-parameters are those of
+``pretrain_config`` and ``grpo_config`` (``tiny`` and ``grpo_tiny``); a block's ``pretrain`` / ``grpo`` entries are
+overrides of those files' fields (a field they do not have is an error).
 """
 
 import ml_collections
@@ -60,8 +60,8 @@ def get_config():
     # epochs of grpo.steps_per_epoch steps each (0 = the transferred head); its closed loop is table2's (non-reactive,
     # num_steps, plan_interval, batch_size).
     c.full = _profile(
-        # tiny as it is (2,000 scenes, 1,000 steps), 500 held out (Table 3's 500). Pre-training 2,000 steps (ADE 3.09 m
-        # against 4.03) left GRPO's 40 steps unable to move the heads: every held-out reward fell (session 7).
+        # tiny as it is (2,000 scenes, 1,000 steps), 500 held out (Table 3's 500). A 2,000-step pre-training (session 7,
+        # the first ego_status version) left GRPO's 40 steps unable to move the heads: every held-out reward fell.
         pretrain={"data": {"num_eval": 500}},
         grpo={},  # grpo_tiny as it is: 40 steps per strategy
         table1={"num_scenes": 500, "batch_size": 16},

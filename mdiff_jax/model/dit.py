@@ -32,8 +32,8 @@ TIME_FREQUENCY_DIM = 256
 TIME_MAX_PERIOD = 10000.0
 FINAL_LAYER_EXPANSION = 4  # final_layer.proj hidden = 4 * hidden_dim, independent of mlp_ratio
 # ego_current_state channels the optional ego-status embedding reads: the velocity vx, vy. Not the acceleration,
-# steering or yaw rate: in closed loop those come back from the tracker that follows the last plan, and reading them
-# cut the tiny model's closed-loop score from 12 to 4 (comfort 0.96 -> 0.23; BUILD_NOTES, Model).
+# steering or yaw rate: in closed loop those come back from the tracker that follows the last plan. Reading them gave
+# the tiny base head a closed-loop score of 4.1, against 21.1 with the velocity only (BUILD_NOTES, Model).
 EGO_STATUS_CHANNELS = slice(4, 6)
 
 
