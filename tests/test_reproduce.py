@@ -130,7 +130,9 @@ def test_results_md_has_the_tables_beside_the_paper(run):
     assert "| explicit | 20 |" not in text and "| implicit | 2 |" in text  # our epochs, the paper's at the same
     assert "| explicit | 0 | " in text and "| 5.0160 | " in text
     for check in results["orderings"]:
-        assert f"- {check['claim']}: **{'holds' if check['holds'] else 'does not hold'}**" in text
+        noise = ", within noise" if check.get("within_noise") else ""
+        verdict = ("holds" if check["holds"] else "does not hold") + noise
+        assert f"- {check['claim']}: **{verdict}**" in text
 
 
 def test_the_orderings_are_computed():
