@@ -161,6 +161,7 @@ def test_denoiser_matches_reference(reference):
         current_states=jnp.asarray(io["x_t"].reshape(batch, P, F, 4)[:, :, 0]),
         neighbor_current_mask=jnp.asarray(io["neighbor_current_mask"]),
         route_lanes=jnp.asarray(io["route_lanes"]),
+        ego_state=jnp.zeros((batch, CFG.data.ego_state_dim), jnp.float32),  # the reference reads no ego state
     )
     params = reference["params"]
     cond = condition_jit(params, enc)

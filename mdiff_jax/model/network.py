@@ -55,7 +55,7 @@ class EncoderOutput:
         neighbor_current_mask: [B, P - 1] bool, True = neighbour slot empty (current state all zero).
         route_lanes: [B, R, V, 12] normalised route lanes (the decoder's route encoder input).
         ego_state: [B, 10] normalised ``ego_current_state``; the decoder reads its velocity channels only with
-            ``config.model.ego_status`` (None where the scene has none, which that setting then refuses).
+            ``config.model.ego_status``.
     """
 
     encoding: jax.Array
@@ -63,7 +63,7 @@ class EncoderOutput:
     current_states: jax.Array
     neighbor_current_mask: jax.Array
     route_lanes: jax.Array
-    ego_state: Optional[jax.Array] = None
+    ego_state: jax.Array
 
 
 @struct.dataclass
@@ -494,13 +494,8 @@ def precompute_condition(
     """
     trunk = build_trunk(config)
     variables = {"params": params["decoder"]["trunk"]}
-    ego_state = enc.ego_state
-    if ego_state is None:
-        if trunk.ego_status:
-            raise ValueError("config.model.ego_status is on but the EncoderOutput has no ego_state")
-        ego_state = jnp.zeros((enc.encoding.shape[0], int(config.data.ego_state_dim)), enc.encoding.dtype)
     route_encoding, cross_key_values = trunk.apply(
-        variables, enc.route_lanes, enc.encoding, ego_state, train, method=DiTTrunk.condition,
+        variables, enc.route_lanes, enc.encoding, enc.ego_state, train, method=DiTTrunk.condition,
         rngs=_dropout_rngs(train, rng)
     )
     batch = route_encoding.shape[0]
