@@ -37,9 +37,24 @@ def test_constant_speed_statistics_are_exact(small_cfg):
     assert float(stats["acceleration"]) < 1e-3 and float(stats["jerk"]) < 1e-2
     assert float(stats["mid_speed_pct"]) == 100.0 and float(stats["low_speed_pct"]) == 0.0
     assert float(stats["ade"]) == 0.0 and float(stats["fde"]) == 0.0
+    assert float(stats["start_offset"]) < 1e-6
     slower = open_loop.trajectory_statistics(_straight(5.0, steps), plan, scene)
     np.testing.assert_allclose(float(slower["fde"]), 10.0 * 0.1 * steps, rtol=1e-5)  # 10 m/s slower
     assert float(slower["low_speed_pct"]) == 100.0
+    np.testing.assert_allclose(float(slower["start_offset"]), 1.0, rtol=1e-5)  # 0.5 m instead of 1.5 m
+
+
+def test_start_offset_is_the_junction_that_dominates_the_jerk(small_cfg):
+    scene = {k: jnp.asarray(v) for k, v in random_scene(np.random.default_rng(0), small_cfg).items()}
+    scene["ego_current_state"] = jnp.asarray([0, 0, 1, 0, 10.0, 0, 0, 0, 0, 0], jnp.float32)
+    plan = _straight(10.0, small_cfg.future_len)
+    shifted = plan.at[:, 1].add(0.3)  # the same smooth plan, 0.3 m to the left of where it should start
+    smooth = open_loop.trajectory_statistics(plan, plan, scene)
+    offset = open_loop.trajectory_statistics(shifted, plan, scene)
+    np.testing.assert_allclose(float(offset["start_offset"]), 0.3, rtol=1e-5)
+    # A first step of 1.044 m instead of 1 m: accelerations +4.4 and -4.4 m/s^2, jerks -88 and +44 m/s^3.
+    assert float(offset["jerk"]) > 100 * max(float(smooth["jerk"]), 1e-3)
+    assert float(offset["acceleration"]) > 0.05 > float(smooth["acceleration"])
 
 
 def test_evaluate_open_loop_reports_every_head_and_the_expert(tmp_path):

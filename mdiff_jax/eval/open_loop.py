@@ -72,8 +72,12 @@ def paired_ade_summary(model_ade: np.ndarray, cv_ade: np.ndarray) -> dict[str, f
 
 
 # Paper Table 1 columns (speed bins: low 0-10, mid 10-20, high > 20 m/s), plus accuracy and safety of the plan.
+# ``start_offset`` (m, not in the paper): how far the first waypoint lies from the current state carried one step at
+# its velocity. The finite-difference acceleration and jerk start from the current state, so an offset of d metres
+# puts d / dt^2 into the first acceleration and d / dt^3 into the first jerks: it shows how much of those columns
+# is the junction between the current state and the plan rather than the plan's own motion.
 TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde",
-                  "collision_rate", "offroad_rate")
+                  "collision_rate", "offroad_rate", "start_offset")
 
 
 def expert_trajectory(scene) -> jax.Array:
@@ -88,9 +92,11 @@ def trajectory_statistics(trajectory: jax.Array, expert: jax.Array, scene,
 
     Motion terms are per-trajectory means of the finite-difference speed, |acceleration| and |jerk| from the
     current state (the reward module's kinematics, so rewards and tables measure the same thing); the speed shares
-    count waypoints; collision and off-road are 0/1 per trajectory (any step).
+    count waypoints; collision and off-road are 0/1 per trajectory (any step); ``start_offset`` is the distance of
+    the first waypoint from ``(x, y) + (vx, vy) * dt`` of ``ego_current_state``.
     """
     kin = rewards.kinematics(trajectory, scene, settings)
+    ego = jnp.asarray(scene["ego_current_state"], trajectory.dtype)
     speed = kin["speed"]
     ade, fde = displacement_errors(trajectory[None, :, :2], expert[None, :, :2])
     return {
@@ -104,6 +110,7 @@ def trajectory_statistics(trajectory: jax.Array, expert: jax.Array, scene,
         "fde": fde[0],
         "collision_rate": 100.0 * rewards.collision(trajectory, scene, settings).value,
         "offroad_rate": 100.0 * (rewards.off_road(trajectory, scene, settings).value > 0),
+        "start_offset": jnp.linalg.norm(trajectory[0, :2] - (ego[:2] + settings.dt * ego[4:6])),
     }
 
 

@@ -20,6 +20,9 @@ import math
 from mdiff_jax.eval.closed_loop_eval import BASELINES, COLUMNS as TABLE2_COLUMNS
 
 TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct")
+# Beside the paper's columns: the plan's start offset (``open_loop.TABLE1_COLUMNS``), the junction behind most of
+# a tiny model's acceleration and jerk.
+TABLE1_DIAGNOSTICS = ("start_offset",)
 MODES = ("nonreactive", "reactive")
 DESIGNS = ("explicit", "implicit")
 
@@ -58,7 +61,8 @@ PAPER_SOURCES = {
 
 def table1_rows(open_loop_result: dict) -> dict:
     """``{head: {Table 1 column: value}}`` of :func:`mdiff_jax.eval.open_loop.evaluate_open_loop`'s result."""
-    return {name: {c: float(row[c]) for c in TABLE1_COLUMNS} for name, row in open_loop_result["strategies"].items()}
+    columns = TABLE1_COLUMNS + TABLE1_DIAGNOSTICS
+    return {name: {c: float(row[c]) for c in columns} for name, row in open_loop_result["strategies"].items()}
 
 
 def table2_rows(closed_loop_result: dict) -> dict:
@@ -147,14 +151,15 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def table1_markdown(table1: dict) -> list[str]:
-    """Table 1 lines: for each head our row and the paper's."""
+    """Table 1 lines: for each head our row and the paper's (``-`` where a source has no value)."""
+    columns = TABLE1_COLUMNS + TABLE1_DIAGNOSTICS
     rows = []
     for head, row in table1.items():
-        rows.append([head, "ours"] + [_cell(row[c]) for c in TABLE1_COLUMNS])
+        rows.append([head, "ours"] + [_cell(row.get(c)) for c in columns])
         paper = PAPER["table1"].get(head)
         if paper:
-            rows.append([head, "paper"] + [_cell(paper[c]) for c in TABLE1_COLUMNS])
-    return _table(["head", "source", *TABLE1_COLUMNS], rows)
+            rows.append([head, "paper"] + [_cell(paper.get(c)) for c in columns])
+    return _table(["head", "source", *columns], rows)
 
 
 def table2_markdown(table2: dict) -> list[str]:
