@@ -74,8 +74,9 @@ def paired_ade_summary(model_ade: np.ndarray, cv_ade: np.ndarray) -> dict[str, f
 # Paper Table 1 columns (speed bins: low 0-10, mid 10-20, high > 20 m/s), plus accuracy and safety of the plan.
 # ``start_offset`` (m, not in the paper): how far the first waypoint lies from the current state carried one step at
 # its velocity. The finite-difference acceleration and jerk start from the current state, so an offset of d metres
-# puts d / dt^2 into the first acceleration and d / dt^3 into the first jerks: it shows how much of those columns
-# is the junction between the current state and the plan rather than the plan's own motion.
+# along the heading puts d / dt^2 into the first acceleration and d / dt^3 into the first jerks (a sideways one
+# much less: it barely changes the first step's length). It shows how much of those columns is the junction
+# between the current state and the plan rather than the plan's own motion.
 TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde",
                   "collision_rate", "offroad_rate", "start_offset")
 

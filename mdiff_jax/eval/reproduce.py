@@ -60,7 +60,8 @@ PAPER_SOURCES = {
 
 
 def table1_rows(open_loop_result: dict) -> dict:
-    """``{head: {Table 1 column: value}}`` of :func:`mdiff_jax.eval.open_loop.evaluate_open_loop`'s result."""
+    """``{head: {column: value}}`` (the paper's Table 1 columns and :data:`TABLE1_DIAGNOSTICS`) of
+    :func:`mdiff_jax.eval.open_loop.evaluate_open_loop`'s result."""
     columns = TABLE1_COLUMNS + TABLE1_DIAGNOSTICS
     return {name: {c: float(row[c]) for c in columns} for name, row in open_loop_result["strategies"].items()}
 
