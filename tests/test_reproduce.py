@@ -72,7 +72,7 @@ def test_results_json_has_the_three_tables(run):
     heads = list(repro_config().strategies)
     assert list(results["table1"]) == heads
     for row in results["table1"].values():
-        assert set(row) == set(reproduce.TABLE1_COLUMNS + reproduce.TABLE1_DIAGNOSTICS)
+        assert set(row) == set(reproduce.TABLE1_ROW_COLUMNS)
         assert abs(row["low_speed_pct"] + row["mid_speed_pct"] + row["high_speed_pct"] - 100.0) < 1e-3
     assert list(results["table2"]) == ["nonreactive", "reactive"]
     for rows in results["table2"].values():

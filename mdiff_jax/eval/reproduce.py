@@ -23,6 +23,7 @@ TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_spee
 # Beside the paper's columns: the plan's start offset (``open_loop.TABLE1_COLUMNS``), the junction behind most of
 # a tiny model's acceleration and jerk.
 TABLE1_DIAGNOSTICS = ("start_offset",)
+TABLE1_ROW_COLUMNS = TABLE1_COLUMNS + TABLE1_DIAGNOSTICS  # a results.json Table 1 row
 MODES = ("nonreactive", "reactive")
 DESIGNS = ("explicit", "implicit")
 
@@ -60,10 +61,10 @@ PAPER_SOURCES = {
 
 
 def table1_rows(open_loop_result: dict) -> dict:
-    """``{head: {column: value}}`` (the paper's Table 1 columns and :data:`TABLE1_DIAGNOSTICS`) of
+    """``{head: {column: value}}`` (:data:`TABLE1_ROW_COLUMNS`) of
     :func:`mdiff_jax.eval.open_loop.evaluate_open_loop`'s result."""
-    columns = TABLE1_COLUMNS + TABLE1_DIAGNOSTICS
-    return {name: {c: float(row[c]) for c in columns} for name, row in open_loop_result["strategies"].items()}
+    return {name: {c: float(row[c]) for c in TABLE1_ROW_COLUMNS}
+            for name, row in open_loop_result["strategies"].items()}
 
 
 def table2_rows(closed_loop_result: dict) -> dict:
@@ -153,14 +154,13 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 def table1_markdown(table1: dict) -> list[str]:
     """Table 1 lines: for each head our row and the paper's (``-`` where a source has no value)."""
-    columns = TABLE1_COLUMNS + TABLE1_DIAGNOSTICS
     rows = []
     for head, row in table1.items():
-        rows.append([head, "ours"] + [_cell(row.get(c)) for c in columns])
+        rows.append([head, "ours"] + [_cell(row.get(c)) for c in TABLE1_ROW_COLUMNS])
         paper = PAPER["table1"].get(head)
         if paper:
-            rows.append([head, "paper"] + [_cell(paper.get(c)) for c in columns])
-    return _table(["head", "source", *columns], rows)
+            rows.append([head, "paper"] + [_cell(paper.get(c)) for c in TABLE1_ROW_COLUMNS])
+    return _table(["head", "source", *TABLE1_ROW_COLUMNS], rows)
 
 
 def table2_markdown(table2: dict) -> list[str]:
