@@ -65,7 +65,7 @@ def diffusion_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.beta_min = 0.1
     c.beta_max = 20.0
-    c.t_eps = 1e-3  # smallest diffusion time: training draws t ~ U(t_eps, 1); sampling ends there
+    c.t_eps = 1e-3  # smallest diffusion time: training draws t in [t_eps, 1]; sampling ends there
     c.num_steps = 10  # DPM-Solver++ steps (11 network evaluations with denoise-to-zero)
     c.temperature = 0.5  # std of the initial future noise x_T
     c.alpha_planning_loss = 1.0  # L = L_neighbor + alpha * L_ego (Eq. 1)

@@ -167,6 +167,29 @@ def _replay_network(ref, counter=None):
     return network
 
 
+def test_log_snr_time_sampling_is_uniform_in_lambda_and_shares_the_uniform_draw():
+    key, n, t_eps = jax.random.PRNGKey(3), 20_000, 1e-3
+    t_uniform, z_uniform = loss.sample_t_and_noise(key, n, (2,), t_eps, "uniform", SDE)
+    t_log, z_log = loss.sample_t_and_noise(key, n, (2,), t_eps, "log_snr", SDE)
+    np.testing.assert_array_equal(z_log, z_uniform)
+    assert float(t_log.min()) >= t_eps and float(t_log.max()) <= 1.0
+    # One u drives both and both maps increase, so the orders agree.
+    np.testing.assert_array_equal(np.argsort(np.asarray(t_log)), np.argsort(np.asarray(t_uniform)))
+    lam = np.asarray(SDE.marginal_lambda(t_log))
+    lo, hi = float(SDE.marginal_lambda(jnp.float32(1.0))), float(SDE.marginal_lambda(jnp.float32(t_eps)))
+    u = (hi - lam) / (hi - lo)
+    np.testing.assert_allclose(np.quantile(u, [0.1, 0.5, 0.9]), [0.1, 0.5, 0.9], atol=0.02)
+    # The point of it: about half the draws have SNR > 1 (lambda > 0), against about a quarter for uniform t.
+    snr_above_one = lambda t: float(np.mean(np.asarray(SDE.marginal_lambda(t)) > 0))
+    assert 0.45 < snr_above_one(t_log) < 0.55
+    assert 0.2 < snr_above_one(t_uniform) < 0.3
+
+
+def test_unknown_time_sampling_is_named():
+    with pytest.raises(ValueError, match=r"train.time_sampling: 'cosine' is not one of"):
+        loss.sample_t_and_noise(jax.random.PRNGKey(0), 2, (3, 5, 4), 1e-3, "cosine")
+
+
 def test_time_grid_matches_reference():
     ref = _sample_fixture()
     grid = dpm_solver.time_grid(SDE, 10, 1.0, 1e-3)

@@ -26,6 +26,9 @@ def pretrain_config() -> ml_collections.ConfigDict:
     c.train.grad_clip_norm = 5.0
     c.train.warmup_epochs = 5
     c.train.ema_decay = 0.999
+    # Diffusion times of the x0 loss: 'uniform' in t (the reference) or 'log_snr', uniform in half log-SNR
+    # (mdiff_jax.diffusion.loss.sample_t_and_noise).
+    c.train.time_sampling = "uniform"
     c.train.augment = True  # the reference's current-state perturbation (StatePerturbation)
     c.train.augment_prob = 0.5
     c.train.dropout = True  # dropout / drop-path at the model config's rates

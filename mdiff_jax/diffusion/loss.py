@@ -83,20 +83,47 @@ def prepare_targets(
     return Targets(all_gt, neighbor_future_mask, ego_future, neighbors_future)
 
 
-def sample_t_and_noise(rng: jax.Array, batch: int, shape: tuple[int, ...], t_eps: float) -> tuple[Array, Array]:
-    """Draws t ~ U(t_eps, 1) (as u (1 - t_eps) + t_eps) and z ~ N(0, I) of shape [batch, *shape].
+TIME_SAMPLINGS = ("uniform", "log_snr")
+
+
+def sample_t_and_noise(
+    rng: jax.Array,
+    batch: int,
+    shape: tuple[int, ...],
+    t_eps: float,
+    time_sampling: str = "uniform",
+    sde: VPSDE = VPSDE(),
+) -> tuple[Array, Array]:
+    """Draws the training times t and the noise z ~ N(0, I) of shape [batch, *shape].
+
+    Both samplings map the same u ~ U(0, 1) draw:
+
+    - ``'uniform'`` (the reference): t = u (1 - t_eps) + t_eps, t ~ U(t_eps, 1).
+    - ``'log_snr'``: lambda = lambda(t_eps) + u (lambda(1) - lambda(t_eps)), t = inverse_lambda(lambda), i.e. uniform
+      in half log-SNR, the variable whose grid DPM-Solver++ walks in equal steps, so every solver step's stretch of
+      time gets an equal share of the training draws. Half of them then have SNR > 1 (t < 0.25), against a quarter
+      with ``'uniform'``, where x_t still says much about x_0 (BUILD_NOTES, Training, session 9).
 
     Args:
         rng: PRNG key.
         batch: B (static).
         shape: per-sample noise shape (static), the future part [P, T, D].
         t_eps: smallest diffusion time, `config.diffusion.t_eps`.
+        time_sampling: one of `TIME_SAMPLINGS` (`config.train.time_sampling`).
+        sde: the noise schedule (read by ``'log_snr'`` only).
 
     Returns:
-        (t [B] float32, z [B, *shape] float32).
+        (t [B] float32 in [t_eps, 1], z [B, *shape] float32).
     """
+    if time_sampling not in TIME_SAMPLINGS:
+        raise ValueError(f"train.time_sampling: {time_sampling!r} is not one of {TIME_SAMPLINGS}")
     rng_t, rng_z = jax.random.split(rng)
-    t = jax.random.uniform(rng_t, (batch,), jnp.float32) * (1.0 - t_eps) + t_eps
+    u = jax.random.uniform(rng_t, (batch,), jnp.float32)
+    if time_sampling == "uniform":
+        t = u * (1.0 - t_eps) + t_eps
+    else:
+        lam_1, lam_eps = sde.marginal_lambda(jnp.float32(1.0)), sde.marginal_lambda(jnp.float32(t_eps))
+        t = jnp.clip(sde.inverse_lambda(lam_eps + u * (lam_1 - lam_eps)), t_eps, 1.0)
     z = jax.random.normal(rng_z, (batch, *shape), jnp.float32)
     return t, z
 

@@ -37,7 +37,8 @@ def make_pretrain_loss(config, strategy_id: int = 0):
                              rng=encoder_rng if dropout else None)
         targets = prepare_targets(batch["ego_agent_future"], batch["neighbor_agents_future"], enc.current_states,
                                   config.data.predicted_neighbor_num)
-        t, z = sample_t_and_noise(noise_rng, targets.all_gt.shape[0], future_shape, config.diffusion.t_eps)
+        t, z = sample_t_and_noise(noise_rng, targets.all_gt.shape[0], future_shape, config.diffusion.t_eps,
+                                  config.train.get("time_sampling", "uniform"), sde)
 
         def denoise_fn(x_t, t):
             return network.denoise(params, config, enc, x_t, t, strategy_id, train=dropout,
