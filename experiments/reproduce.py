@@ -3,7 +3,7 @@ r"""The paper's experiments at CPU scale: pre-training, head transfer, GRPO, Tab
     python -m experiments.reproduce --config=experiments/configs/repro_cpu.py --workdir=runs/repro [--quick] \
         [--config.quick.table2.num_scenarios=4]
 
-``--quick`` uses the config's ``quick`` size profile (12-16 minutes on 2 CPU cores, half of it the pre-training)
+``--quick`` uses the config's ``quick`` size profile (12-17 minutes on 2 CPU cores, half of it the pre-training)
 instead of ``full`` (about an hour). Each stage runs in its own subdirectory of ``--workdir`` and is skipped when
 complete, so running the same command again resumes. Writes ``results.json`` and ``results.md`` (the tables beside
 the paper's numbers and the orderings checked) and ``figures/``. The stages live in

@@ -96,6 +96,16 @@ def test_unknown_config_key_is_named(tmp_path, micro_data):
     assert result.returncode != 0 and "num_stepz" in result.stderr
 
 
+def test_unknown_time_sampling_fails_before_the_workdir_is_made(tmp_path):
+    from mdiff_jax.training.pretrain import train_and_evaluate
+
+    config = _micro_config()
+    config.train.time_sampling = "cosine"
+    with pytest.raises(ValueError, match=r"train.time_sampling: 'cosine' is not one of \('uniform', 'log_snr'\)"):
+        train_and_evaluate(config, tmp_path / "w")
+    assert not (tmp_path / "w").exists()
+
+
 def _contents(workdir: Path) -> dict:
     return {str(p.relative_to(workdir)): p.read_bytes() for p in sorted(workdir.rglob("*")) if p.is_file()}
 

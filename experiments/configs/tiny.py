@@ -24,13 +24,13 @@ def get_config():
     # scenes say too little about the ego's own speed: without it, 2,000 steps give ADE 6.84 m against constant
     # velocity's 6.49 m on 500 held-out scenes; with it, 1,000 steps give 4.56 m (BUILD_NOTES, Training, session 7).
     c.model.ego_status = True
-    # The nearest 40 lanes and 16 neighbours (synthetic scenes average 36 lanes within 100 m and 28 agents): the
-    # encoder's cost is linear in the slots, and every slot is computed, padded or not.
     # L = L_neighbor + 10 L_ego (the reference weighs them 1:1). With 1:1 the tiny model spends its width on the ten
     # neighbours' futures: its plans start 1.7 m from where the car is and the comfortable head cannot learn to
     # smooth them. 10:1 gives ADE 3.75 m (against 4.34), starts 0.7 m off, and comfortable GRPO then lowers the jerk
     # (BUILD_NOTES, Results, session 9).
     c.diffusion.alpha_planning_loss = 10.0
+    # The nearest 40 lanes and 16 neighbours (synthetic scenes average 36 lanes within 100 m and 28 agents): the
+    # encoder's cost is linear in the slots, and every slot is computed, padded or not.
     c.data.lane_num = 40
     c.data.agent_num = 16
     c.data.num_synthetic = 2000

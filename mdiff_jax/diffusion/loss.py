@@ -86,6 +86,12 @@ def prepare_targets(
 TIME_SAMPLINGS = ("uniform", "log_snr")
 
 
+def check_time_sampling(time_sampling: str) -> None:
+    """Raises ValueError naming ``train.time_sampling`` unless it is one of `TIME_SAMPLINGS`."""
+    if time_sampling not in TIME_SAMPLINGS:
+        raise ValueError(f"train.time_sampling: {time_sampling!r} is not one of {TIME_SAMPLINGS}")
+
+
 def sample_t_and_noise(
     rng: jax.Array,
     batch: int,
@@ -101,8 +107,8 @@ def sample_t_and_noise(
     - ``'uniform'`` (the reference): t = u (1 - t_eps) + t_eps, t ~ U(t_eps, 1).
     - ``'log_snr'``: lambda = lambda(t_eps) + u (lambda(1) - lambda(t_eps)), t = inverse_lambda(lambda), i.e. uniform
       in half log-SNR, the variable whose grid DPM-Solver++ walks in equal steps, so every solver step's stretch of
-      time gets an equal share of the training draws. Half of them then have SNR > 1 (t < 0.25), against a quarter
-      with ``'uniform'``, where x_t still says much about x_0 (BUILD_NOTES, Training, session 9).
+      time gets an equal share of the training draws. Half of them then have SNR > 1 (t < 0.25), where x_t still
+      says much about x_0; with ``'uniform'`` a quarter do (BUILD_NOTES, Training, session 9).
 
     Args:
         rng: PRNG key.
@@ -115,8 +121,7 @@ def sample_t_and_noise(
     Returns:
         (t [B] float32 in [t_eps, 1], z [B, *shape] float32).
     """
-    if time_sampling not in TIME_SAMPLINGS:
-        raise ValueError(f"train.time_sampling: {time_sampling!r} is not one of {TIME_SAMPLINGS}")
+    check_time_sampling(time_sampling)
     rng_t, rng_z = jax.random.split(rng)
     u = jax.random.uniform(rng_t, (batch,), jnp.float32)
     if time_sampling == "uniform":

@@ -149,6 +149,7 @@ def to_host(tree):
 
 def train_and_evaluate(config, workdir) -> dict:
     """Pre-trains one head, resuming from ``<workdir>/checkpoints`` if present; returns ``summary.json``'s dict."""
+    objective.make_pretrain_loss(config)  # a bad loss setting fails here, before the workdir is touched
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     checkpointer = ckpt.Checkpointer(workdir, config.train.keep_checkpoints, config.train.async_checkpoints)
