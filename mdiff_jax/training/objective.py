@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 
 from mdiff_jax.data.augmentation import perturb_current_state
-from mdiff_jax.diffusion.loss import check_time_sampling, diffusion_loss, prepare_targets, sample_t_and_noise
+from mdiff_jax.diffusion.loss import diffusion_loss, prepare_targets, sample_t_and_noise
 from mdiff_jax.diffusion.sde import VPSDE
 from mdiff_jax.model import network
 from mdiff_jax.planner import normalized_inputs
@@ -25,8 +25,6 @@ def make_pretrain_loss(config, strategy_id: int = 0):
 
     ``train`` switches the augmentation (if ``config.train.augment``) and dropout (if ``config.train.dropout``).
     """
-    time_sampling = config.train.get("time_sampling", "uniform")
-    check_time_sampling(time_sampling)
     sde = VPSDE.from_config(config.diffusion)
     future_shape = (1 + config.data.predicted_neighbor_num, config.data.future_len, 4)
 
@@ -40,7 +38,7 @@ def make_pretrain_loss(config, strategy_id: int = 0):
         targets = prepare_targets(batch["ego_agent_future"], batch["neighbor_agents_future"], enc.current_states,
                                   config.data.predicted_neighbor_num)
         t, z = sample_t_and_noise(noise_rng, targets.all_gt.shape[0], future_shape, config.diffusion.t_eps,
-                                  time_sampling, sde)
+                                  config.train.time_sampling, sde)
 
         def denoise_fn(x_t, t):
             return network.denoise(params, config, enc, x_t, t, strategy_id, train=dropout,

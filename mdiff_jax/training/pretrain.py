@@ -25,6 +25,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, steps_per_epoch
+from mdiff_jax.diffusion.loss import check_time_sampling
 from mdiff_jax.training import checkpoint as ckpt
 from mdiff_jax.training import objective, run_dir
 from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
@@ -149,7 +150,7 @@ def to_host(tree):
 
 def train_and_evaluate(config, workdir) -> dict:
     """Pre-trains one head, resuming from ``<workdir>/checkpoints`` if present; returns ``summary.json``'s dict."""
-    objective.make_pretrain_loss(config)  # a bad loss setting fails here, before the workdir is touched
+    check_time_sampling(config.train.time_sampling)  # here, not at the first trace: before the workdir is touched
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     checkpointer = ckpt.Checkpointer(workdir, config.train.keep_checkpoints, config.train.async_checkpoints)
