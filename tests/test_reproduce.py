@@ -33,7 +33,7 @@ MICRO = {
     "table1": {"num_scenes": 4, "batch_size": 4},
     "table2": {"num_scenarios": 2, "num_steps": 12, "plan_interval": 5, "batch_size": 2,
                "modes": ("nonreactive", "reactive")},
-    "table3": {"epochs": (0, 1, 2), "num_scenes": 2, "num_scenarios": 2},
+    "table3": {"epochs": (0, 1, 2), "epoch_steps": 1, "num_scenes": 2, "num_scenarios": 2},
     "tradeoff": {"steps": (1,), "num_scenes": 2, "num_scenarios": 2},
     "figures": {"profile_scenes": 2},
 }
@@ -92,7 +92,7 @@ def test_results_json_has_the_three_tables(run):
     assert all(isinstance(c["holds"], bool) for c in results["orderings"])
     assert isinstance(results["orderings"][3]["within_noise"], bool)  # the run's scenario count reached the check
     meta = results["meta"]
-    assert meta["profile"] == "full" and meta["policy_epoch_steps"] == 1 and meta["skipped_stages"] == []
+    assert meta["profile"] == "full" and meta["table3_epoch_steps"] == 1 and meta["skipped_stages"] == []
     assert set(meta["stage_wall_s"]) == set(reproduce_run.STAGES)
     for name in ("strategies", "profiles", "tradeoff", "tradeoff_paper", "tradeoff_sweep"):
         assert Path(meta["figures"][name]).read_bytes().startswith(b"\x89PNG")
@@ -216,7 +216,9 @@ def test_refusals_name_the_problem(run, tmp_path):
         reproduce_run.setup(_with(micro_config(), "full.tradeoff.steps", (0, 2)), tmp_path / "d")
     with pytest.raises(ValueError, match="tradeoff_reference: 'nope' is not one of the tradeoff_variants"):
         reproduce_run.setup(_with(micro_config(), "tradeoff_reference", "nope"), tmp_path / "e")
-    assert not any((tmp_path / name).exists() for name in "cde")
+    with pytest.raises(ValueError, match=r"full\.table3\.epoch_steps must be >= 1, got 0"):
+        reproduce_run.setup(_with(micro_config(), "full.table3.epoch_steps", 0), tmp_path / "f")
+    assert not any((tmp_path / name).exists() for name in "cdef")
     (tmp_path / "file").write_text("x")
     with pytest.raises(NotADirectoryError, match="is a file"):
         reproduce_run.setup(micro_config(), tmp_path / "file")

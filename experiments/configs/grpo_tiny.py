@@ -32,12 +32,15 @@ def get_config():
     g.optimizer = "sgd"
     g.learning_rate = 1e-3  # 3e-3 shifted speed twice as far but cost 3-7 points of collision / off-road rate
     g.steps_per_epoch = 1
-    g.ema_decay = 0.9  # a 10-step horizon for a 40-step run (0.999 would leave the EMA head at the init)
+    g.ema_decay = 0.9  # a 10-step horizon (0.999 would leave the EMA head of a 160-step run near the init)
     t = c.train
     t.batch_size = 4
-    t.num_steps = 40  # per strategy
+    # Per strategy. In 40 steps every head learns only the offset all scenes' plans share at the current state,
+    # so comfortable and conservative end equally smooth; comfortable's scene-by-scene junction takes longer, and
+    # by 120-160 steps it is the smoothest head while conservative overshoots (BUILD_NOTES "Session 10").
+    t.num_steps = 160
     t.log_every = 5
-    t.checkpoint_every = 20
+    t.checkpoint_every = 40
     e = c.eval
     e.num_scenes = 100  # every held-out scene of tiny; one scene is 1 point of the collision / off-road rates
     e.batch_size = 16

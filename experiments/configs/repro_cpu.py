@@ -56,30 +56,31 @@ def get_config():
     }
     # Sizes. table1.num_scenes / table3.num_scenes: open-loop held-out scenes (paper: 2,000 and 500); table2 /
     # table3 num_scenarios: closed-loop scenarios (paper: nuPlan val14 and 100). num_steps: simulated 0.1 s steps
-    # (149 = 15 s); plan_interval 5: a new plan every 0.5 s (the paper's planning cycle). table3.epochs: GRPO policy
-    # epochs of grpo.steps_per_epoch steps each (0 = the transferred head); its closed loop is table2's (non-reactive,
-    # num_steps, plan_interval, batch_size).
+    # (149 = 15 s); plan_interval 5: a new plan every 0.5 s (the paper's planning cycle). table3.epochs: Table 3's
+    # epochs of table3.epoch_steps GRPO steps each (0 = the transferred head); 20 epochs of 8 steps span the 160
+    # steps every head trains for (the paper's epoch is a pass over its data, ~500 of our steps). Its closed loop is
+    # table2's (non-reactive, num_steps, plan_interval, batch_size).
     c.full = _profile(
         # tiny as it is (2,000 scenes, 1,000 steps), 500 held out (Table 3's 500). A 2,000-step pre-training (session 7,
         # the first ego_status version) left GRPO's 40 steps unable to move the heads: every held-out reward fell.
         pretrain={"data": {"num_eval": 500}},
-        grpo={},  # grpo_tiny as it is: 40 steps per strategy
+        grpo={},  # grpo_tiny as it is: 160 steps per strategy
         table1={"num_scenes": 500, "batch_size": 16},
         table2={"num_scenarios": 100, "num_steps": 149, "plan_interval": 5, "batch_size": 20,
                 "modes": ("nonreactive", "reactive")},
-        table3={"epochs": (0, 3, 5, 10, 15, 20), "num_scenes": 500, "num_scenarios": 100},
-        tradeoff={"steps": (10, 20, 40), "num_scenes": 500, "num_scenarios": 100},
+        table3={"epochs": (0, 3, 5, 10, 15, 20), "epoch_steps": 8, "num_scenes": 500, "num_scenarios": 100},
+        tradeoff={"steps": (40, 80, 160), "num_scenes": 500, "num_scenarios": 100},
         figures={"profile_scenes": 64},
     )
     # quick: the README's tiny pre-training as it is (6 of the 12 minutes from nothing on a 2-core VM, session 7),
-    # grpo_tiny's 40 steps per head, and small evaluation sets.
+    # grpo_tiny's 160 steps per head, and small evaluation sets.
     c.quick = _profile(
         pretrain={},
         grpo={"eval": {"sde_samples": 0}},
         table1={"num_scenes": 100, "batch_size": 20},
         table2={"num_scenarios": 8, "num_steps": 80, "plan_interval": 5, "batch_size": 8,
                 "modes": ("nonreactive", "reactive")},
-        table3={"epochs": (0, 5, 10, 20), "num_scenes": 100, "num_scenarios": 8},
+        table3={"epochs": (0, 5, 10, 20), "epoch_steps": 8, "num_scenes": 100, "num_scenarios": 8},
         tradeoff={"steps": (), "num_scenes": 100, "num_scenarios": 16},  # () skips the sweep
         figures={"profile_scenes": 16},
     )

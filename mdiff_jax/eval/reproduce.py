@@ -246,7 +246,7 @@ def _notes(meta: dict) -> dict:
                   f"every {get('table2_plan_interval')} steps; score x100, components 0-1, mean speed m/s.",
         "table3": f"Ours: the {get('table3_strategy')} head; average speed (m/s) on {get('table3_num_scenes')} "
                   f"held-out scenes, non-reactive closed-loop score on {get('table3_num_scenarios')} scenarios; an "
-                  f"epoch is grpo.steps_per_epoch = {get('policy_epoch_steps')} GRPO step(s).",
+                  f"epoch is table3.epoch_steps = {get('table3_epoch_steps')} GRPO step(s).",
         "tradeoff": f"GRPO variants of the {get('tradeoff_strategy')} head (explicit rewards; "
                     "`tradeoff_variants` in the config), scored as Table 3 with the non-reactive closed-loop score on "
                     f"{get('tradeoff_num_scenarios')} scenarios; shifts and changes against the transferred head.",

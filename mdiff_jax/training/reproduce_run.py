@@ -16,8 +16,8 @@ grpo       (c) GRPO of the ``trained`` heads with the explicit reward design (:f
 table1     (d) paper Table 1: open-loop motion statistics per head (:func:`mdiff_jax.eval.open_loop.evaluate_open_loop`)
 table2     (e) paper Table 2: closed-loop score per head, non-reactive and reactive, plus the ``log_replay`` and
            ``constant_velocity`` baselines (:func:`mdiff_jax.eval.closed_loop_eval.evaluate_closed_loop`)
-table3     (f) paper Table 3: explicit vs implicit rewards for ``table3_strategy`` at GRPO policy epochs
-           ``table3.epochs``: one GRPO run per design, extended epoch by epoch (``run_grpo`` again with a larger
+table3     (f) paper Table 3: explicit vs implicit rewards for ``table3_strategy`` at the epochs
+           ``table3.epochs`` of ``table3.epoch_steps`` GRPO steps each: one GRPO run per design, extended epoch by epoch (``run_grpo`` again with a larger
            ``train.num_steps`` continues it), each epoch's EMA head scored for its open-loop average speed (the
            GRPO run's own held-out evaluation) and its non-reactive closed-loop score; epoch 0 is the transferred head
 tradeoff   (f') beyond the paper: the ``tradeoff_variants`` of the GRPO config (KL weight, ratio, safety weights,
@@ -125,7 +125,7 @@ def _validate(c) -> None:
         raise ValueError(f"{c.profile}.tradeoff.steps must be GRPO step counts >= 1, got {tuple(c.tradeoff.steps)}")
     sizes = {"table1": ("num_scenes", "batch_size"), "table2": ("num_scenarios", "num_steps", "plan_interval",
                                                                 "batch_size"),
-             "table3": ("num_scenes", "num_scenarios"), "tradeoff": ("num_scenes", "num_scenarios"),
+             "table3": ("epoch_steps", "num_scenes", "num_scenarios"), "tradeoff": ("num_scenes", "num_scenarios"),
              "figures": ("profile_scenes",)}
     for block, keys in sizes.items():
         for key in keys:
@@ -412,16 +412,11 @@ class Reproduction:
         return {"rows": rows, "num_scenarios": count}
 
     def table3(self, directory: Path) -> dict:
-        from mdiff_jax.training.grpo_run import make_run_config, policy_epoch_steps
-
         c, t3 = self.config, self.config.table3
         configs = {design: self.scored_grpo_config(c.table3_strategy, design, t3.num_scenes)
                    for design in c.table3_designs}
-        epoch_steps = policy_epoch_steps(make_run_config(configs[c.table3_designs[0]], self.dir("heads")),
-                                         len(self.data.train))
-        epochs = {str(e): e * epoch_steps for e in sorted({int(e) for e in t3.epochs})}
-        return {"rows": self.curves(directory, configs, epochs, int(t3.num_scenarios)),
-                "policy_epoch_steps": epoch_steps}
+        epochs = {str(e): e * int(t3.epoch_steps) for e in sorted({int(e) for e in t3.epochs})}
+        return {"rows": self.curves(directory, configs, epochs, int(t3.num_scenarios))}
 
     def tradeoff(self, directory: Path) -> dict:
         t = self.config.tradeoff
@@ -485,7 +480,8 @@ class Reproduction:
             "table3_strategy": self.config.table3_strategy,
             "table3_num_scenes": min(int(self.config.table3.num_scenes), len(self.data.eval)),
             "table3_num_scenarios": min(int(self.config.table3.num_scenarios), len(self.data.eval)),
-            "policy_epoch_steps": table3["policy_epoch_steps"], "tradeoff_strategy": self.config.tradeoff_strategy,
+            "table3_epoch_steps": int(self.config.table3.epoch_steps),
+            "tradeoff_strategy": self.config.tradeoff_strategy,
             "tradeoff_num_scenarios": min(int(self.config.tradeoff.num_scenarios), len(self.data.eval)),
             "pretrain": pre, "grpo": grpo["strategies"],
             "figures": figures, "stage_wall_s": dict(self.wall), "skipped_stages": list(self.skipped),
