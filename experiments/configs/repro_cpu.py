@@ -3,8 +3,8 @@
     python -m experiments.reproduce --config=experiments/configs/repro_cpu.py --workdir=runs/repro [--quick]
 
 The shared settings are top-level fields; the sizes are in two blocks of the same shape, ``full`` (about an hour
-from nothing on a 2-core VM) and ``quick`` (``--quick``: a pipeline check, 12 minutes from nothing on that VM in
-session 7, half of it the pre-training). Override a size in the block the run uses, e.g.
+from nothing on a 2-core VM) and ``quick`` (``--quick``: a pipeline check, 15 minutes from nothing on that VM in
+session 10, half of it the pre-training). Override a size in the block the run uses, e.g.
 ``--config.quick.table2.num_scenarios=4``. The pre-training and GRPO hyper-parameters are those of
 ``pretrain_config`` and ``grpo_config`` (``tiny`` and ``grpo_tiny``); a block's ``pretrain`` / ``grpo`` entries are
 overrides of those files' fields (a field they do not have is an error).
@@ -72,7 +72,7 @@ def get_config():
         tradeoff={"steps": (40, 80, 160), "num_scenes": 500, "num_scenarios": 100},
         figures={"profile_scenes": 64},
     )
-    # quick: the README's tiny pre-training as it is (6 of the 12 minutes from nothing on a 2-core VM, session 7),
+    # quick: the README's tiny pre-training as it is (7 of the 15 minutes from nothing on a 2-core VM, session 10),
     # grpo_tiny's 160 steps per head, and small evaluation sets.
     c.quick = _profile(
         pretrain={},

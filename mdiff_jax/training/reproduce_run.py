@@ -17,9 +17,10 @@ table1     (d) paper Table 1: open-loop motion statistics per head (:func:`mdiff
 table2     (e) paper Table 2: closed-loop score per head, non-reactive and reactive, plus the ``log_replay`` and
            ``constant_velocity`` baselines (:func:`mdiff_jax.eval.closed_loop_eval.evaluate_closed_loop`)
 table3     (f) paper Table 3: explicit vs implicit rewards for ``table3_strategy`` at the epochs
-           ``table3.epochs`` of ``table3.epoch_steps`` GRPO steps each: one GRPO run per design, extended epoch by epoch (``run_grpo`` again with a larger
-           ``train.num_steps`` continues it), each epoch's EMA head scored for its open-loop average speed (the
-           GRPO run's own held-out evaluation) and its non-reactive closed-loop score; epoch 0 is the transferred head
+           ``table3.epochs`` of ``table3.epoch_steps`` GRPO steps each: one GRPO run per design, extended epoch
+           by epoch (``run_grpo`` again with a larger ``train.num_steps`` continues it), each epoch's EMA head
+           scored for its open-loop average speed (the GRPO run's own held-out evaluation) and its non-reactive
+           closed-loop score; epoch 0 is the transferred head
 tradeoff   (f') beyond the paper: the ``tradeoff_variants`` of the GRPO config (KL weight, ratio, safety weights,
            step size) for ``tradeoff_strategy``, explicit rewards, each run scored as Table 3 after each of
            ``tradeoff.steps`` steps (none: the stage records an empty sweep)
