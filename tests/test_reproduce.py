@@ -116,7 +116,8 @@ def test_tradeoff_sweep_scores_each_variant(run):
     # The reference variant is Table 3's explicit run at epoch 1 (one step per epoch), trained again in its own
     # directory: the same GRPO run, bit for bit.
     assert sweep["grpo_tiny"]["1"]["avg_speed"] == results["table3"]["explicit"]["1"]["avg_speed"]
-    assert sorted(r["variant"] for r in results["tradeoff_ranking"]) == sorted(VARIANTS)
+    last = max(int(n) for n in sweep["grpo_tiny"])
+    assert sorted(r["variant"] for r in results["tradeoff_ranking"] if r["budget_steps"] == last) == sorted(VARIANTS)
     assert "## Trade-off sweep (beyond the paper)" in (workdir / "results.md").read_text()
 
 
@@ -164,22 +165,34 @@ def _sweep_points(*points):
     return {str(steps): {"avg_speed": speed, "score": score} for steps, speed, score in points}
 
 
-def test_tradeoff_ranking_keeps_the_largest_shift_within_the_reference_score_loss():
+def test_tradeoff_ranking_keeps_the_largest_shift_within_each_reference_score_loss():
     rows = {
-        "ref": _sweep_points((0, 9.0, 50.0), (10, 9.5, 45.0), (20, 10.0, 40.0)),  # budget: a loss of 10
+        "ref": _sweep_points((0, 9.0, 50.0), (10, 9.5, 45.0), (20, 10.0, 40.0)),  # budgets: losses of 5 and 10
         "far_but_costly": _sweep_points((0, 9.0, 50.0), (10, 9.8, 38.0), (20, 11.0, 30.0)),
         "cheap": _sweep_points((0, 9.0, 50.0), (10, 10.2, 50.0), (20, 10.4, 39.0)),
         "backwards": _sweep_points((0, 9.0, 50.0), (10, 8.0, 50.0)),
+        "moderate": _sweep_points((0, 9.0, 50.0), (10, 9.3, 47.0), (20, 10.1, 41.0)),
     }
-    ranked = reproduce.tradeoff_ranking(rows, "ref")
-    assert [r["variant"] for r in ranked] == ["cheap", "ref", "backwards", "far_but_costly"]
-    cheap = ranked[0]
-    assert (cheap["steps"], round(cheap["shift"], 6), cheap["score_loss"], cheap["budget"]) == (10, 1.2, 0.0, 10.0)
-    assert ranked[2]["shift"] == -1.0 and ranked[2]["within_budget"]
-    assert not ranked[3]["within_budget"] and ranked[3]["score_loss"] == 12.0  # its smallest loss
-    # A conservative-style reference that slows down: shifts count downwards.
-    slow = {"ref": _sweep_points((0, 9.0, 50.0), (10, 8.0, 50.0)), "b": _sweep_points((0, 9.0, 50.0), (10, 8.5, 50.0))}
-    assert [(r["variant"], r["shift"]) for r in reproduce.tradeoff_ranking(slow, "ref")] == [("ref", 1.0), ("b", 0.5)]
+    ranking = reproduce.tradeoff_ranking(rows, "ref")
+    assert [r["budget_steps"] for r in ranking] == [10] * len(rows) + [20] * len(rows)
+    by_budget = {n: [r for r in ranking if r["budget_steps"] == n] for n in (10, 20)}
+    assert {n: {r["budget"] for r in ranked} for n, ranked in by_budget.items()} == {10: {5.0}, 20: {10.0}}
+    # Within the ref's 10-step loss (5): moderate only reaches its 10-step point; within its 20-step loss (10) it
+    # reaches its 20-step point and passes the ref, while cheap's 20-step point (loss 11) stays out of both.
+    assert [r["variant"] for r in by_budget[10]] == ["cheap", "ref", "moderate", "backwards", "far_but_costly"]
+    assert [r["variant"] for r in by_budget[20]] == ["cheap", "moderate", "ref", "backwards", "far_but_costly"]
+    cheap = by_budget[20][0]
+    assert (cheap["steps"], round(cheap["shift"], 6), cheap["score_loss"]) == (10, 1.2, 0.0)
+    moderate = [(r["steps"], round(r["shift"], 6)) for r in ranking if r["variant"] == "moderate"]
+    assert moderate == [(10, 0.3), (20, 1.1)]
+    assert by_budget[20][3]["shift"] == -1.0 and by_budget[20][3]["within_budget"]
+    costly = by_budget[20][4]
+    assert not costly["within_budget"] and costly["score_loss"] == 12.0  # its smallest loss
+    # A conservative-style reference that slows down: shifts count downwards; a reference that lost no score
+    # gives a budget of 0.
+    slow = {"ref": _sweep_points((0, 9.0, 50.0), (10, 8.0, 50.0)), "b": _sweep_points((0, 9.0, 50.0), (10, 8.5, 51.0))}
+    assert [(r["variant"], r["shift"], r["budget"]) for r in reproduce.tradeoff_ranking(slow, "ref")] == [
+        ("ref", 1.0, 0.0), ("b", 0.5, 0.0)]
     with pytest.raises(ValueError, match="no reference variant 'nope'"):
         reproduce.tradeoff_ranking(rows, "nope")
 

@@ -6,7 +6,8 @@
   :func:`mdiff_jax.eval.closed_loop_eval.evaluate_closed_loop` (heads plus ``log_replay`` and ``constant_velocity``).
 * Table 3 (explicit vs implicit rewards over GRPO epochs): ``{design: {"<epoch>": {"avg_speed", "score"}}}``.
 * The trade-off sweep (beyond the paper): ``{variant: {"<steps>": point}}`` in the same shape, and
-  :func:`tradeoff_ranking`, which variant shifts the behaviour furthest for no more score loss than the reference.
+  :func:`tradeoff_ranking`, which variant shifts the behaviour furthest for no more score loss than the reference
+  after each of its step counts.
 
 :func:`orderings` computes, from a results dict, whether each ordering the paper reports holds (the same function
 on :data:`PAPER` shows that the paper's numbers have them); :func:`results_markdown` renders the tables next to
@@ -188,14 +189,17 @@ def table3_markdown(table3: dict) -> list[str]:
 
 
 def tradeoff_ranking(rows: dict, reference: str) -> list[dict]:
-    """The sweep's variants ranked by the behaviour shift they reach within the reference variant's score loss.
+    """The sweep's variants ranked by the behaviour shift they reach for no more score loss than the reference.
 
     The shift of a point is its average speed minus the first point's, signed so that the reference's last point
     shifts forward (the way its rewards push: up for aggressive, down for conservative); its score loss is the first
-    point's score minus its own. The budget is the reference's largest score loss (0 when it lost none); for every
-    variant the point with the largest shift within that budget is kept (none: the variant loses more score at
-    every step count). Returns ``[{"variant", "steps", "shift", "score_loss", "within_budget", "budget"}]``,
-    largest shift first, variants with no point within the budget last, by their smallest loss.
+    point's score minus its own. There is one ranking per step count n of the reference: the budget is the
+    reference's score loss after n steps (0 when it lost none), and for every variant the point with the largest
+    shift within that budget is kept (none: the variant loses more score at every step count). One budget alone
+    misleads: the reference's largest loss admits every variant once its long runs lose much, its smallest admits
+    none. Returns ``[{"budget_steps", "budget", "variant", "steps", "shift", "score_loss", "within_budget"}]``, by
+    budget step count, then largest shift first, variants with no point within the budget last, by their smallest
+    loss.
     """
     if reference not in rows:
         raise ValueError(f"the sweep has no reference variant {reference!r} (variants: {', '.join(rows)})")
@@ -208,16 +212,19 @@ def tradeoff_ranking(rows: dict, reference: str) -> list[dict]:
 
     ref = points(reference)
     sign = -1.0 if ref and ref[-1][1] < 0 else 1.0
-    budget = max([0.0] + [loss for _, _, loss in ref])
-    ranked = []
-    for name in rows:
-        candidates = [(steps, sign * shift, loss) for steps, shift, loss in points(name)]
-        within = [c for c in candidates if c[2] <= budget + 1e-9]
-        steps, shift, loss = max(within, key=lambda c: c[1]) if within else min(candidates, key=lambda c: c[2])
-        ranked.append({"variant": name, "steps": steps, "shift": shift, "score_loss": loss,
-                       "within_budget": bool(within), "budget": budget})
-    return sorted(ranked, key=lambda r: (not r["within_budget"],
-                                         -r["shift"] if r["within_budget"] else r["score_loss"]))
+    ranking = []
+    for budget_steps, _, reference_loss in ref:
+        budget = max(0.0, reference_loss)
+        ranked = []
+        for name in rows:
+            candidates = [(steps, sign * shift, loss) for steps, shift, loss in points(name)]
+            within = [c for c in candidates if c[2] <= budget + 1e-9]
+            steps, shift, loss = max(within, key=lambda c: c[1]) if within else min(candidates, key=lambda c: c[2])
+            ranked.append({"budget_steps": budget_steps, "budget": budget, "variant": name, "steps": steps,
+                           "shift": shift, "score_loss": loss, "within_budget": bool(within)})
+        ranking += sorted(ranked, key=lambda r: (not r["within_budget"],
+                                                 -r["shift"] if r["within_budget"] else r["score_loss"]))
+    return ranking
 
 
 def tradeoff_markdown(rows: dict) -> list[str]:
@@ -267,11 +274,15 @@ def results_markdown(results: dict) -> str:
             lines += render(results[key]) + [""]
     if results.get("tradeoff"):
         lines += [f"## {TITLES['tradeoff']}", "", notes["tradeoff"], ""] + tradeoff_markdown(results["tradeoff"])
-        lines += ["", "Largest shift within the reference's score loss:", ""]
+        budget_steps = None
         for r in results.get("tradeoff_ranking", []):
+            if r["budget_steps"] != budget_steps:
+                budget_steps = r["budget_steps"]
+                lines += ["", f"Largest shift within the reference's score loss after {budget_steps} steps "
+                              f"({r['budget']:.2f}):", ""]
             where = "within" if r["within_budget"] else "over"
             lines.append(f"- {r['variant']}: shift {r['shift']:.4f} m/s at {r['steps']} steps, score loss "
-                         f"{r['score_loss']:.2f} ({where} the budget {r['budget']:.2f})")
+                         f"{r['score_loss']:.2f} ({where} the budget)")
         lines.append("")
     lines += ["## Orderings checked", ""]
     for check in results.get("orderings", orderings(results)):
