@@ -196,8 +196,8 @@ def tradeoff_ranking(rows: dict, reference: str) -> list[dict]:
     point's score minus its own. There is one ranking per step count n of the reference: the budget is the
     reference's score loss after n steps (0 when it lost none), and for every variant the point with the largest
     shift within that budget is kept (none: the variant loses more score at every step count). One budget alone
-    misleads: the reference's largest loss admits every variant once its long runs lose much, its smallest admits
-    none. Returns ``[{"budget_steps", "budget", "variant", "steps", "shift", "score_loss", "within_budget"}]``, by
+    misleads: the reference's largest loss admits every variant once its long runs lose much, its smallest hardly
+    any. Returns ``[{"budget_steps", "budget", "variant", "steps", "shift", "score_loss", "within_budget"}]``, by
     budget step count, then largest shift first, variants with no point within the budget last, by their smallest
     loss.
     """
