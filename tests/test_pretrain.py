@@ -91,6 +91,25 @@ def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data, straight):
     assert steps == [1, 2, 3, 4, 5, 6]
 
 
+@pytest.mark.parametrize("name", ["tiny", "small", "paper"])
+def test_pretraining_configs_set_only_fields_the_experiment_has(name):
+    # A misspelt field in a config file would otherwise become a new field that nothing reads.
+    import importlib
+
+    sys.path.insert(0, str(ROOT))
+    from experiments.configs.common import pretrain_config
+
+    def flat(tree, prefix=""):
+        out = set()
+        for key, value in tree.items():
+            out |= flat(value, f"{prefix}{key}.") if hasattr(value, "items") else {prefix + key}
+        return out
+
+    config = importlib.import_module(f"experiments.configs.{name}").get_config()
+    assert flat(config) - flat(pretrain_config()) == set()
+    assert config.train.num_steps > 0 and config.train.batch_size > 0
+
+
 def test_unknown_config_key_is_named(tmp_path, micro_data):
     result = _run(tmp_path / "w", micro_data, "--config.train.num_stepz=3", check=False)
     assert result.returncode != 0 and "num_stepz" in result.stderr
