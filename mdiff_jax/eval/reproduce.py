@@ -16,6 +16,7 @@ on :data:`PAPER` shows that the paper's numbers have them); :func:`results_markd
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from mdiff_jax.eval.closed_loop_eval import BASELINES, COLUMNS as TABLE2_COLUMNS
@@ -212,12 +213,12 @@ def tradeoff_ranking(rows: dict, reference: str) -> list[dict]:
 
     ref = points(reference)
     sign = -1.0 if ref and ref[-1][1] < 0 else 1.0
+    signed = {name: [(steps, sign * shift, loss) for steps, shift, loss in points(name)] for name in rows}
     ranking = []
     for budget_steps, _, reference_loss in ref:
         budget = max(0.0, reference_loss)
         ranked = []
-        for name in rows:
-            candidates = [(steps, sign * shift, loss) for steps, shift, loss in points(name)]
+        for name, candidates in signed.items():
             within = [c for c in candidates if c[2] <= budget + 1e-9]
             steps, shift, loss = max(within, key=lambda c: c[1]) if within else min(candidates, key=lambda c: c[2])
             ranked.append({"budget_steps": budget_steps, "budget": budget, "variant": name, "steps": steps,
@@ -274,15 +275,15 @@ def results_markdown(results: dict) -> str:
             lines += render(results[key]) + [""]
     if results.get("tradeoff"):
         lines += [f"## {TITLES['tradeoff']}", "", notes["tradeoff"], ""] + tradeoff_markdown(results["tradeoff"])
-        budget_steps = None
-        for r in results.get("tradeoff_ranking", []):
-            if r["budget_steps"] != budget_steps:
-                budget_steps = r["budget_steps"]
-                lines += ["", f"Largest shift within the reference's score loss after {budget_steps} steps "
-                              f"({r['budget']:.2f}):", ""]
-            where = "within" if r["within_budget"] else "over"
-            lines.append(f"- {r['variant']}: shift {r['shift']:.4f} m/s at {r['steps']} steps, score loss "
-                         f"{r['score_loss']:.2f} ({where} the budget)")
+        for budget_steps, group in itertools.groupby(results.get("tradeoff_ranking", []),
+                                                     key=lambda r: r["budget_steps"]):
+            group = list(group)
+            lines += ["", f"Largest shift within the reference's score loss after {budget_steps} steps "
+                          f"({group[0]['budget']:.2f}):", ""]
+            for r in group:
+                where = "within" if r["within_budget"] else "over"
+                lines.append(f"- {r['variant']}: shift {r['shift']:.4f} m/s at {r['steps']} steps, score loss "
+                             f"{r['score_loss']:.2f} ({where} the budget)")
         lines.append("")
     lines += ["## Orderings checked", ""]
     for check in results.get("orderings", orderings(results)):
