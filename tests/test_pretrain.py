@@ -93,20 +93,16 @@ def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data, straight):
 
 @pytest.mark.parametrize("name", ["tiny", "small", "paper"])
 def test_pretraining_configs_set_only_fields_the_experiment_has(name):
-    # A misspelt field in a config file would otherwise become a new field that nothing reads.
+    # A misspelt field in a config file would otherwise become a new field that nothing reads. apply_overrides
+    # raises, naming the field, on any field that pretrain_config does not have.
     import importlib
 
     sys.path.insert(0, str(ROOT))
     from experiments.configs.common import pretrain_config
-
-    def flat(tree, prefix=""):
-        out = set()
-        for key, value in tree.items():
-            out |= flat(value, f"{prefix}{key}.") if hasattr(value, "items") else {prefix + key}
-        return out
+    from mdiff_jax.training.reproduce_run import apply_overrides
 
     config = importlib.import_module(f"experiments.configs.{name}").get_config()
-    assert flat(config) - flat(pretrain_config()) == set()
+    apply_overrides(pretrain_config(), config, name, "pretrain_config")
     assert config.train.num_steps > 0 and config.train.batch_size > 0
 
 
