@@ -6,17 +6,17 @@ r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
 
 ``plan``: batch 1, every input slot valid, 10 solver steps: ``plan_ms`` (one strategy), ``plan_all_heads_ms`` (all
 K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. the head), ``compile_s`` (first
-``plan`` call). ``train``: ``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, and
-``examples_per_sec``. ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
-synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
-GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts
-alone (one call, encoder included) and ``grpo_over_sampling``, the median per-round ratio of the two
-(``mdiff_jax.rl.grpo.benchmark``).
+``plan`` call), ``plan_all_over_plan`` (their ratio; the four are timed in turn, call by call) and
+``compiler_options`` (the planner's XLA options, ``planner.planning_compiler_options``). ``train``:
+``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, and ``examples_per_sec``. ``sim``:
+``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16) synthetic scenarios with the
+(randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one GRPO step (``config.grpo``,
+default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts alone (one call, encoder
+included) and ``grpo_over_sampling``, the median per-round ratio of the two (``mdiff_jax.rl.grpo.benchmark``).
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import time
 
@@ -29,7 +29,7 @@ from ml_collections import config_flags
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
 from mdiff_jax.model import network
-from mdiff_jax.planner import encode_and_condition, plan, plan_all_strategies
+from mdiff_jax.planner import Planner, encode_and_condition, planning_compiler_options
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
 _WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train", "sim", "grpo"], "what to time")
@@ -55,13 +55,24 @@ def dense_scene(config, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def median_ms(fn, repeats: int) -> float:
     """Median wall time of ``fn()`` (which must block until its result is ready), after one warm-up call."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1000.0 * float(np.median(times))
+    return interleaved_median_ms({"fn": lambda _: fn()}, repeats)["fn"]
+
+
+def interleaved_median_ms(functions: dict, repeats: int) -> dict:
+    """name -> median wall time (ms) of ``fn(i)`` over calls i = 0 .. repeats - 1, after one warm-up call each.
+
+    The functions take turns call by call, so a phase of a busy machine slows all of them alike and their ratios
+    (``plan_all_heads_ms / plan_ms``) stay comparable. Each ``fn`` must block until its result is ready.
+    """
+    for fn in functions.values():
+        fn(0)
+    times = {name: [] for name in functions}
+    for i in range(repeats):
+        for name, fn in functions.items():
+            start = time.perf_counter()
+            fn(i)
+            times[name].append(time.perf_counter() - start)
+    return {name: 1000.0 * float(np.median(t)) for name, t in times.items()}
 
 
 def benchmark_plan(config, repeats: int, batch: int = 1) -> dict:
@@ -72,27 +83,29 @@ def benchmark_plan(config, repeats: int, batch: int = 1) -> dict:
     scene = {k: jnp.asarray(v) for k, v in dense_scene(config, batch).items()}
     rng = jax.random.key(1)
 
-    plan_fn = jax.jit(functools.partial(plan, config=config))
+    planner = Planner(config)  # the jitted functions (and XLA options) a user of the planner gets
+    plan_fn = planner.plan
     start = time.perf_counter()
     jax.block_until_ready(plan_fn(params, scene, jnp.int32(0), rng))
     compile_s = time.perf_counter() - start
-    ids = iter(range(10**9))
-    plan_ms = median_ms(lambda: jax.block_until_ready(
-        plan_fn(params, scene, jnp.int32(next(ids) % len(config.model.strategies)), rng)), repeats)
-
-    all_fn = jax.jit(functools.partial(plan_all_strategies, config=config))
-    plan_all_ms = median_ms(lambda: jax.block_until_ready(all_fn(params, scene, rng)), repeats)
-
-    encode_fn = jax.jit(lambda p, s: encode_and_condition(p, config, s)[1])
-    encoder_ms = median_ms(lambda: jax.block_until_ready(encode_fn(params, scene)), repeats)
+    num_strategies = len(config.model.strategies)
+    options = planning_compiler_options()
+    encode_fn = jax.jit(lambda p, s: encode_and_condition(p, config, s)[1], compiler_options=options)
     cond = encode_fn(params, scene)
     x_t = jnp.zeros(cond.current_states.shape[:2] + (config.data.future_len + 1, 4), jnp.float32)
-    denoise_fn = jax.jit(lambda p, c, x, t: network.denoise(p, config, c, x, t, jnp.int32(0)))
+    denoise_fn = jax.jit(lambda p, c, x, t: network.denoise(p, config, c, x, t, jnp.int32(0)),
+                         compiler_options=options)
     t = jnp.full((batch,), 0.5, jnp.float32)
-    denoiser_ms = median_ms(lambda: jax.block_until_ready(denoise_fn(params, cond, x_t, t)), repeats)
-    return {"what": "plan", "batch": batch, "num_strategies": len(config.model.strategies), "plan_ms": plan_ms,
-            "plan_all_heads_ms": plan_all_ms, "encoder_ms": encoder_ms, "denoiser_ms": denoiser_ms,
-            "compile_s": compile_s, "num_solver_steps": int(config.diffusion.num_steps)}
+    medians = interleaved_median_ms({
+        # Every call switches the strategy: switching costs nothing (a traced id).
+        "plan_ms": lambda i: jax.block_until_ready(plan_fn(params, scene, jnp.int32(i % num_strategies), rng)),
+        "plan_all_heads_ms": lambda i: jax.block_until_ready(planner.plan_all_strategies(params, scene, rng)),
+        "encoder_ms": lambda i: jax.block_until_ready(encode_fn(params, scene)),
+        "denoiser_ms": lambda i: jax.block_until_ready(denoise_fn(params, cond, x_t, t)),
+    }, repeats)
+    return {"what": "plan", "batch": batch, "num_strategies": num_strategies, **medians,
+            "plan_all_over_plan": medians["plan_all_heads_ms"] / medians["plan_ms"], "compile_s": compile_s,
+            "num_solver_steps": int(config.diffusion.num_steps), "compiler_options": options or {}}
 
 
 def benchmark_train(config, repeats: int, batch: int = 32) -> dict:

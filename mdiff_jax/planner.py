@@ -5,13 +5,13 @@ DPM-Solver++ 2M steps plus denoise-to-zero with the current state held fixed, in
 
 The strategy id is a traced integer, so one compiled ``plan`` serves every head: switching strategies at run time
 costs neither a recompilation nor a reload. ``plan_all_strategies`` encodes once and runs the K solvers as one
-batch of K x B trajectories through the shared trunk, each slice finished by its own head.
+sequence of K plans per scene through the shared trunk, each plan finished by its own head.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Mapping
+from typing import Mapping, Optional
 
 import jax
 import jax.numpy as jnp
@@ -67,35 +67,34 @@ def plan(params, scene: Mapping, strategy_id, rng: jax.Array, *, config) -> jax.
     return _solve(config, network.make_denoise_fn(params, config, cond, strategy_id), enc.current_states, rng)
 
 
-def _tile(tree, k: int):
-    return jax.tree.map(lambda a: jnp.concatenate([a] * k, axis=0), tree)
-
-
 def plan_all_strategies(params, scene: Mapping, rng: jax.Array, *, config) -> jax.Array:
     """Plans with every strategy head from one encoding and one shared initial noise.
+
+    The K plans of a scene travel through the solver as one token sequence of K x P agents (``plans_per_scene``):
+    a block-diagonal self-attention mask keeps each plan to itself, so every plan is the one :func:`plan` gives with
+    the same key, while the trunk's matmuls see K times the rows and the scene's cross-attention keys and values are
+    read once for all K instead of being copied per head. Each head then finishes its own slice of the tokens.
 
     Returns:
       [K, B, P, future_len, 4] in strategy-id order.
     """
     enc, cond = encode_and_condition(params, config, scene)
     heads = [params["decoder"]["heads"][name] for name in network.strategy_names(config)]
-    k, batch = len(heads), enc.current_states.shape[0]
-    cond_k = _tile(cond, k)
+    k, (batch, agents) = len(heads), enc.current_states.shape[:2]
 
     def denoise_fn(x_t, t):
-        trunk = network.trunk_forward(params, config, cond_k, x_t, t)
-        outputs = []
-        for i, head in enumerate(heads):
-            piece = jax.tree.map(lambda a: a[i * batch:(i + 1) * batch], trunk)
-            outputs.append(network.apply_head(head, piece))
-        return jnp.concatenate(outputs, axis=0)
+        trunk = network.trunk_forward(params, config, cond, x_t, t, plans_per_scene=k)
+        return jnp.concatenate([
+            network.apply_head(head, trunk.replace(features=trunk.features[:, i * agents:(i + 1) * agents]))
+            for i, head in enumerate(heads)
+        ], axis=1)
 
     x_T = dpm_solver.initial_noise(rng, enc.current_states, config.data.future_len, config.diffusion.temperature)
-    x0 = dpm_solver.sample(denoise_fn, _tile(x_T, k), _tile(enc.current_states, k),
+    x0 = dpm_solver.sample(denoise_fn, jnp.tile(x_T, (1, k, 1, 1)), jnp.tile(enc.current_states, (1, k, 1)),
                            VPSDE.from_config(config.diffusion), num_steps=config.diffusion.num_steps,
                            t_0=config.diffusion.t_eps)
-    out = denormalize_state(x0)[:, :, 1:]
-    return out.reshape((k, batch) + out.shape[1:])
+    out = denormalize_state(x0)[:, :, 1:]  # [B, K x P, future_len, 4]
+    return jnp.swapaxes(out.reshape((batch, k, agents) + out.shape[2:]), 0, 1)
 
 
 def ego_poses(trajectories: jax.Array) -> jax.Array:
@@ -104,8 +103,22 @@ def ego_poses(trajectories: jax.Array) -> jax.Array:
     return jnp.concatenate([ego[..., :2], jnp.arctan2(ego[..., 3], ego[..., 2])[..., None]], axis=-1)
 
 
+# XLA:CPU hands matmuls to YNNPACK by default. For one scene the denoiser's matmuls have 11 to 44 rows, where
+# XLA's own Eigen dots are faster: plan_ms 38.6 against 47.9 and plan_all_strategies 60.4 against 83.3 (paper
+# config, medians, one process, variants interleaved; BUILD_NOTES, Measured results). Training's large matmuls are
+# faster with YNNPACK (paper train step 6.3 s against 7.5 s), so the option is set per compiled planner, not
+# process-wide. At 16 scenes per call the two are within noise.
+CPU_PLANNING_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+def planning_compiler_options() -> Optional[dict]:
+    """The XLA options :class:`Planner` compiles with on the default backend (None: XLA's defaults)."""
+    return dict(CPU_PLANNING_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
+
+
 class Planner:
-    """Jitted ``plan`` and ``plan_all_strategies`` bound to one config.
+    """Jitted ``plan`` and ``plan_all_strategies`` bound to one config, compiled with
+    :func:`planning_compiler_options`.
 
     Example::
 
@@ -115,8 +128,10 @@ class Planner:
 
     def __init__(self, config):
         self.config = config
-        self.plan = jax.jit(functools.partial(plan, config=config))
-        self.plan_all_strategies = jax.jit(functools.partial(plan_all_strategies, config=config))
+        options = planning_compiler_options()
+        self.plan = jax.jit(functools.partial(plan, config=config), compiler_options=options)
+        self.plan_all_strategies = jax.jit(functools.partial(plan_all_strategies, config=config),
+                                           compiler_options=options)
 
     def strategy_id(self, name: str) -> jnp.ndarray:
         """The int32 id of a strategy name; an unknown name raises naming the known ones."""

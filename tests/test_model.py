@@ -15,6 +15,7 @@ import pytest
 from flax import traverse_util
 
 from conftest import requires_shared
+from mdiff_jax import planner
 from mdiff_jax.config import get_base_config
 from mdiff_jax.convert import load_reference_params
 from mdiff_jax.model import network
@@ -380,6 +381,25 @@ def test_replicate_head_copies_one_head_everywhere(params):
         same = jax.tree.map(np.array_equal, copied["decoder"]["heads"][name], params["decoder"]["heads"]["aggressive"])
         assert all(jax.tree.leaves(same))
     assert copied["encoder"] is params["encoder"]
+
+
+def test_plan_all_strategies_is_each_heads_own_plan(params, scenes):
+    """K plans folded into one token sequence per scene (block-diagonal self-attention) give the K plans that
+    ``plan`` gives one by one with the same key, padded neighbours included; the Planner's XLA options (Eigen dots
+    on CPU) change only the rounding."""
+    rng = jax.random.key(4)
+    separate = jax.jit(functools.partial(planner.plan, config=CFG))
+    one_by_one = np.stack([np.asarray(separate(params, scenes, jnp.int32(sid), rng)) for sid in range(K)])
+    compiled = planner.Planner(CFG)
+    all_plans = np.asarray(compiled.plan_all_strategies(params, scenes, rng))
+    assert all_plans.shape == (K, 2, P, CFG.data.future_len, 4)
+    np.testing.assert_allclose(all_plans, one_by_one, atol=5e-4)  # metres; the solver amplifies rounding
+    assert min(np.abs(one_by_one[i] - one_by_one[j]).max() for i in range(K) for j in range(i)) > 0.1
+    np.testing.assert_allclose(np.asarray(compiled.plan(params, scenes, jnp.int32(2), rng)), one_by_one[2],
+                               atol=5e-4)
+    if jax.default_backend() == "cpu":
+        hlo = compiled.plan.lower(params, scenes, jnp.int32(2), rng).compile().as_text()
+        assert "__ynn_fusion" not in hlo, "the planner's compiler options did not reach XLA"
 
 
 # ------------------------------------------------------------------------------------------------------------

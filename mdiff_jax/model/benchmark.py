@@ -2,8 +2,9 @@ r"""CPU latency of the model's pieces at batch 1: ``python -m mdiff_jax.model.be
 
 Times (ms, jit-compiled, ``block_until_ready``) the encoder, the per-plan condition, one denoiser call (traced
 strategy id), all heads on one trunk pass, 11 denoiser calls in a ``lax.scan`` after the encoder (the network part of
-a plan), and ``mdiff_jax.planner.plan`` when that module is importable. The paper-size model with random weights and
-an all-valid scene (the cost is the same for any scene: every slot is computed).
+a plan), and ``Planner.plan``, all compiled with the planner's XLA options (``planner.planning_compiler_options``).
+The paper-size model with random weights and an all-valid scene (the cost is the same for any scene: every slot is
+computed).
 
 The variants run interleaved, round after round, and the minimum and the median over all repetitions are reported:
 on a shared machine the minimum is the figure to compare, the median shows the noise.
@@ -11,6 +12,7 @@ on a shared machine the minimum is the figure to compare, the median shows the n
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 
@@ -19,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
+from mdiff_jax import planner
 from mdiff_jax.config import get_base_config
 from mdiff_jax.model import network
 
@@ -57,10 +60,11 @@ def time_interleaved(functions: dict, rounds: int, repeats: int) -> dict:
 def build(config):
     """The timed functions and their arguments."""
     params, scene = network.random_params(config), random_scene(config)
-    encode = jax.jit(lambda p, s: network.encode(p, config, s))
-    condition = jax.jit(lambda p, e: network.precompute_condition(p, config, e))
-    denoise = jax.jit(lambda p, c, x, t, sid: network.denoise(p, config, c, x, t, sid))
-    all_heads = jax.jit(lambda p, c, x, t: network.denoise_all_heads(p, config, c, x, t))
+    jit = functools.partial(jax.jit, compiler_options=planner.planning_compiler_options())  # as the Planner
+    encode = jit(lambda p, s: network.encode(p, config, s))
+    condition = jit(lambda p, e: network.precompute_condition(p, config, e))
+    denoise = jit(lambda p, c, x, t, sid: network.denoise(p, config, c, x, t, sid))
+    all_heads = jit(lambda p, c, x, t: network.denoise_all_heads(p, config, c, x, t))
     enc = encode(params, scene)
     cond = condition(params, enc)
     agents, points = 1 + config.data.predicted_neighbor_num, 1 + config.data.future_len
@@ -70,7 +74,7 @@ def build(config):
 
     times = jnp.linspace(1.0, config.diffusion.t_eps, _SOLVER_CALLS, dtype=jnp.float32)
 
-    @jax.jit
+    @jit
     def network_plan(p, s, x, sid):
         """Encoder, condition (with the solver times) and 11 denoiser calls; the solver's few vector ops are left
         out."""
@@ -88,15 +92,8 @@ def build(config):
         "denoise_all_heads": (all_heads, (params, cond, x_t, t)),
         "encode+11xdenoise": (network_plan, (params, scene, x_t, sid)),
     }
-    try:
-        from mdiff_jax import planner  # pylint: disable=g-import-not-at-top
-    except ImportError:
-        return functions
     raw_scene = dict(scene)  # plan() normalises raw inputs; the cost does not depend on the values
-    functions["planner.plan"] = (
-        jax.jit(lambda p, s, sid, rng: planner.plan(p, s, sid, rng, config=config)),
-        (params, raw_scene, sid, jax.random.key(0)),
-    )
+    functions["planner.plan"] = (planner.Planner(config).plan, (params, raw_scene, sid, jax.random.key(0)))
     return functions
 
 

@@ -153,7 +153,8 @@ class DiTBlock(nn.Module):
             x: [B, P, D] agent tokens.
             cross_key_value: (keys, values) from :meth:`cross_key_value`.
             modulation: [B, 6D] from :meth:`modulation`.
-            key_padding_mask: [B, P] bool, True = invalid agent (ignored as a self-attention key).
+            key_padding_mask: [B, P] bool, True = invalid agent (ignored as a self-attention key), or [B, P, P]
+                per query (:meth:`DiTTrunk.__call__` with several plans per scene).
             train: Attention dropout on.
         """
         shift1, scale1, gate1, shift2, scale2, gate2 = jnp.split(modulation, 6, axis=-1)
@@ -253,6 +254,7 @@ class DiTTrunk(nn.Module):
         cross_key_values,
         key_padding_mask: jax.Array,
         train: bool = False,
+        plans_per_scene: int = 1,
     ) -> jax.Array:
         """The token path of ``DiT.forward`` up to (not including) the final layer.
 
@@ -262,14 +264,23 @@ class DiTTrunk(nn.Module):
             cross_key_values: From :meth:`condition`.
             key_padding_mask: [B, P] bool, True = invalid agent; the ego (token 0) must be False.
             train: Attention dropout on.
+            plans_per_scene: N > 1 when ``trajectories`` holds N whole plans of one scene one after another,
+                [B, N x P, ...] (one per strategy head in ``plan_all_strategies``). A block-diagonal self-attention
+                mask keeps every plan's tokens to themselves (keys of other plans weigh exactly 0), while
+                the N plans share one query matrix against the scene's cross-attention keys and values.
 
         Returns:
-            [B, P, D] features after the last block.
+            [B, N x P, D] features after the last block.
         """
         x = self.preproj(trajectories)
         self.sow("intermediates", "preproj_out", x)
-        # Row 0 of agent_embedding marks the ego token, row 1 every neighbour token.
-        x = x + self.agent_embedding(jnp.minimum(jnp.arange(x.shape[1]), 1))
+        agents = x.shape[1] // plans_per_scene
+        # Row 0 of agent_embedding marks each plan's ego token, row 1 every neighbour token.
+        x = x + self.agent_embedding(jnp.minimum(jnp.arange(x.shape[1]) % agents, 1))
+        if plans_per_scene > 1:
+            plan_of_token = jnp.arange(x.shape[1]) // agents
+            other_plan = plan_of_token[:, None] != plan_of_token[None, :]
+            key_padding_mask = other_plan[None] | jnp.tile(key_padding_mask, (1, plans_per_scene))[:, None, :]
         for block, modulation, key_value in zip(self.blocks, modulations, cross_key_values):
             x = block(x, key_value, modulation, key_padding_mask, train)
             self.sow("intermediates", "block_outputs", x)

@@ -305,8 +305,10 @@ class MultiHeadAttention(nn.Module):
             query: [B, H, Lq, hd] from :meth:`project_query`.
             keys: [B, H, hd, Lk] and values [B, H, Lk, hd] from :meth:`project_key_value`.
             key_padding_mask: Optional [B, Lk] bool, PyTorch polarity: True = this key is padding and gets zero
-                weight. A query row whose keys are all masked gives NaN in PyTorch; here it gives uniform weights,
-                and the callers keep the reference rules (fusion token 0, DiT ego token always valid) anyway.
+                weight; or [B, Lq, Lk], one row of masked keys per query (the block-diagonal mask of several
+                plans folded into one token sequence). A query row whose keys are all masked gives NaN in
+                PyTorch; here it gives uniform weights, and the callers keep the reference rules (fusion token 0,
+                DiT ego token always valid) anyway.
             train: Apply attention dropout (rng 'dropout').
 
         Returns:
@@ -315,7 +317,8 @@ class MultiHeadAttention(nn.Module):
         scores = query @ keys
         if key_padding_mask is not None:
             # A finite minimum instead of -inf: exp() still underflows to exactly 0 for masked keys.
-            scores = jnp.where(key_padding_mask[:, None, None, :], jnp.finfo(scores.dtype).min, scores)
+            per_query = key_padding_mask if key_padding_mask.ndim == 3 else key_padding_mask[:, None, :]
+            scores = jnp.where(per_query[:, None], jnp.finfo(scores.dtype).min, scores)
         weights = jax.nn.softmax(scores, axis=-1)
         weights = self.attention_dropout(weights, train)
         out = jnp.swapaxes(weights @ values, -2, -3)  # [B, Lq, H, hd]

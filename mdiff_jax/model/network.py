@@ -570,6 +570,7 @@ def trunk_forward(
     train: bool = False,
     rng: Optional[jax.Array] = None,
     return_intermediates: bool = False,
+    plans_per_scene: int = 1,
 ):
     """The shared DiT trunk (``DiT.forward`` up to the final layer) for one noisy trajectory batch.
 
@@ -583,6 +584,8 @@ def trunk_forward(
         train: Attention dropout on.
         rng: Dropout key, required when ``train``.
         return_intermediates: Also return ``preproj_out``, ``t_embedding``, ``block_outputs`` [depth, B, P, D].
+        plans_per_scene: N > 1 when ``x_t`` is [B, N x P, ...], N plans of each scene one after another that must
+            not see each other (:meth:`DiTTrunk.__call__`); ``cond`` stays the one of B scenes.
 
     Returns:
         :class:`TrunkOutput`, or ``(TrunkOutput, intermediates)``.
@@ -599,7 +602,8 @@ def trunk_forward(
         )
     else:
         y, modulations = _step_condition(params, config, cond, t, lookup=True)
-    args = (x_t.reshape(batch, agents, -1), modulations, cond.cross_key_values, cond.self_attn_mask, train)
+    args = (x_t.reshape(batch, agents, -1), modulations, cond.cross_key_values, cond.self_attn_mask, train,
+            plans_per_scene)
     if return_intermediates:
         features, state = trunk.apply(variables, *args, rngs=rngs, mutable=["intermediates"])
         intermediates = {**_flatten_intermediates(time_state["intermediates"]),
