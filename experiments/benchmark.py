@@ -7,12 +7,13 @@ r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
 ``plan``: batch 1, every input slot valid, 10 solver steps: ``plan_ms`` (one strategy), ``plan_all_heads_ms`` (all
 K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. the head), ``compile_s`` (first
 ``plan`` call), ``plan_all_over_plan`` (their ratio; the four are timed in turn, call by call) and
-``compiler_options`` (the planner's XLA options, ``planner.planning_compiler_options``). ``train``:
-``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, and ``examples_per_sec``. ``sim``:
-``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16) synthetic scenarios with the
-(randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one GRPO step (``config.grpo``,
-default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts alone (one call, encoder
-included) and ``grpo_over_sampling``, the median per-round ratio of the two (``mdiff_jax.rl.grpo.benchmark``).
+``compiler_options`` (the planner's XLA options, ``xla_options.planning_compiler_options``). ``train``:
+``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, ``examples_per_sec`` and the step's
+``compiler_options``. ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
+synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
+GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts
+alone (one call, encoder included) and ``grpo_over_sampling``, the median per-round ratio of the two
+(``mdiff_jax.rl.grpo.benchmark``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ from ml_collections import config_flags
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
 from mdiff_jax.model import network
-from mdiff_jax.planner import Planner, encode_and_condition, planning_compiler_options
+from mdiff_jax.planner import Planner, encode_and_condition
+from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
 _WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train", "sim", "grpo"], "what to time")
@@ -130,7 +132,8 @@ def benchmark_train(config, repeats: int, batch: int = 32) -> dict:
 
     step_ms = median_ms(one_step, repeats)
     return {"what": "train", "batch": batch, "train_step_ms": step_ms, "examples_per_sec": batch / step_ms * 1000.0,
-            "compile_s": compile_s, "augment": bool(config.train.augment), "dropout": True}
+            "compile_s": compile_s, "augment": bool(config.train.augment), "dropout": True,
+            "compiler_options": training_compiler_options() or {}}
 
 
 def benchmark_sim(config, repeats: int, batch: int = 16, num_steps: int = 149) -> dict:

@@ -11,7 +11,7 @@ sequence of K plans per scene through the shared trunk, each plan finished by it
 from __future__ import annotations
 
 import functools
-from typing import Mapping, Optional
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +21,7 @@ from mdiff_jax.data.scene import INPUT_KEYS
 from mdiff_jax.diffusion import dpm_solver
 from mdiff_jax.diffusion.sde import VPSDE
 from mdiff_jax.model import network
+from mdiff_jax.xla_options import planning_compiler_options
 
 
 def normalized_inputs(scene: Mapping) -> dict:
@@ -103,22 +104,9 @@ def ego_poses(trajectories: jax.Array) -> jax.Array:
     return jnp.concatenate([ego[..., :2], jnp.arctan2(ego[..., 3], ego[..., 2])[..., None]], axis=-1)
 
 
-# XLA:CPU hands matmuls to YNNPACK by default. For one scene the denoiser's matmuls have 11 to 44 rows, where
-# XLA's own Eigen dots are faster: plan_ms 38.6 against 47.9 and plan_all_strategies 60.4 against 83.3 (paper
-# config, medians, one process, variants interleaved; BUILD_NOTES, Measured results). Training's large matmuls are
-# faster with YNNPACK (paper train step 6.3 s against 7.5 s), so the option is set per compiled planner, not
-# process-wide. At 16 scenes per call the two are within noise.
-CPU_PLANNING_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
-
-
-def planning_compiler_options() -> Optional[dict]:
-    """The XLA options :class:`Planner` compiles with on the default backend (None: XLA's defaults)."""
-    return dict(CPU_PLANNING_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
-
-
 class Planner:
     """Jitted ``plan`` and ``plan_all_strategies`` bound to one config, compiled with
-    :func:`planning_compiler_options`.
+    ``xla_options.planning_compiler_options`` (Eigen dots on CPU).
 
     Example::
 

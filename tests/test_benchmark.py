@@ -1,4 +1,4 @@
-"""The speed benchmark's plan measurement: the fields it reports and the order in which it times them."""
+"""The speed benchmarks: the fields they report, the options of what they time, the order in which they time it."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from experiments import benchmark
-from mdiff_jax.planner import planning_compiler_options
+from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.configs.micro import get_config  # noqa: E402
@@ -30,3 +30,11 @@ def test_plan_benchmark_reports_the_planner_it_times():
         assert result[key] > 0, key
     assert result["plan_all_over_plan"] == pytest.approx(result["plan_all_heads_ms"] / result["plan_ms"])
     assert result["compiler_options"] == (planning_compiler_options() or {})
+
+
+def test_train_benchmark_reports_the_step_it_times():
+    config = get_config()
+    result = benchmark.benchmark_train(config, repeats=2, batch=4)
+    assert result["batch"] == 4 and result["train_step_ms"] > 0
+    assert result["examples_per_sec"] == pytest.approx(4 / result["train_step_ms"] * 1000.0)
+    assert result["compiler_options"] == (training_compiler_options() or {})

@@ -2,9 +2,9 @@ r"""CPU latency of the model's pieces at batch 1: ``python -m mdiff_jax.model.be
 
 Times (ms, jit-compiled, ``block_until_ready``) the encoder, the per-plan condition, one denoiser call (traced
 strategy id), all heads on one trunk pass, 11 denoiser calls in a ``lax.scan`` after the encoder (the network part of
-a plan), and ``Planner.plan``, all compiled with the planner's XLA options (``planner.planning_compiler_options``).
-The paper-size model with random weights and an all-valid scene (the cost is the same for any scene: every slot is
-computed).
+a plan), and ``Planner.plan``, all compiled with the planner's XLA options
+(``xla_options.planning_compiler_options``). The paper-size model with random weights and an all-valid scene (the
+cost is the same for any scene: every slot is computed).
 
 The variants run interleaved, round after round, and the minimum and the median over all repetitions are reported:
 on a shared machine the minimum is the figure to compare, the median shows the noise.
@@ -24,6 +24,7 @@ from absl import app, flags
 from mdiff_jax import planner
 from mdiff_jax.config import get_base_config
 from mdiff_jax.model import network
+from mdiff_jax.xla_options import planning_compiler_options
 
 _ROUNDS = flags.DEFINE_integer("rounds", 10, "interleaved rounds")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per variant and round")
@@ -60,7 +61,7 @@ def time_interleaved(functions: dict, rounds: int, repeats: int) -> dict:
 def build(config):
     """The timed functions and their arguments."""
     params, scene = network.random_params(config), random_scene(config)
-    jit = functools.partial(jax.jit, compiler_options=planner.planning_compiler_options())  # as the Planner
+    jit = functools.partial(jax.jit, compiler_options=planning_compiler_options())  # as the Planner
     encode = jit(lambda p, s: network.encode(p, config, s))
     condition = jit(lambda p, e: network.precompute_condition(p, config, e))
     denoise = jit(lambda p, c, x, t, sid: network.denoise(p, config, c, x, t, sid))

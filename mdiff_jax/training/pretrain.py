@@ -30,6 +30,7 @@ from mdiff_jax.training import checkpoint as ckpt
 from mdiff_jax.training import objective, run_dir
 from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
 from mdiff_jax.training.optim import ema_update, make_optimizer
+from mdiff_jax.xla_options import training_compiler_options
 
 CONFIG_FILE = "config.json"
 
@@ -56,7 +57,8 @@ def init_state(config, tx: optax.GradientTransformation, rng: jax.Array) -> dict
 
 
 def make_train_step(config, tx: optax.GradientTransformation, schedule):
-    """Returns ``train_step(state, batch) -> (state, metrics)``, jitted with the state donated."""
+    """Returns ``train_step(state, batch) -> (state, metrics)``, jitted with the state donated and
+    ``xla_options.training_compiler_options`` (YNNPACK for the dots only, on CPU)."""
     loss_fn = objective.make_pretrain_loss(config)
     ema_decay = float(config.train.ema_decay)
 
@@ -75,7 +77,7 @@ def make_train_step(config, tx: optax.GradientTransformation, schedule):
         metrics = dict(aux, loss=loss, grad_norm=optax.global_norm(grads), lr=schedule(state["step"]))
         return new_state, metrics
 
-    return jax.jit(train_step, donate_argnums=0)
+    return jax.jit(train_step, donate_argnums=0, compiler_options=training_compiler_options())
 
 
 @dataclasses.dataclass
