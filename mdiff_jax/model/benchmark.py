@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import json
-import time
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +23,7 @@ from absl import app, flags
 from mdiff_jax import planner
 from mdiff_jax.config import get_base_config
 from mdiff_jax.model import network
+from mdiff_jax.timing import time_in_turn
 from mdiff_jax.xla_options import planning_compiler_options
 
 _ROUNDS = flags.DEFINE_integer("rounds", 10, "interleaved rounds")
@@ -44,16 +44,9 @@ def random_scene(config, seed: int = 0) -> dict:
 
 
 def time_interleaved(functions: dict, rounds: int, repeats: int) -> dict:
-    """name -> {'min_ms', 'median_ms'} over rounds x repeats calls, variants alternating."""
-    for fn, args in functions.values():
-        jax.block_until_ready(fn(*args))  # compile
-    times = {name: [] for name in functions}
-    for _ in range(rounds):
-        for name, (fn, args) in functions.items():
-            for _ in range(repeats):
-                start = time.perf_counter()
-                jax.block_until_ready(fn(*args))
-                times[name].append(time.perf_counter() - start)
+    """name -> {'min_ms', 'median_ms'} over rounds x repeats calls of ``fn(*args)``, variants alternating."""
+    times = time_in_turn({name: (lambda _, fn=fn, args=args: jax.block_until_ready(fn(*args)))
+                          for name, (fn, args) in functions.items()}, rounds, repeats)
     return {name: {"min_ms": round(1e3 * min(t), 3), "median_ms": round(1e3 * float(np.median(t)), 3)}
             for name, t in times.items()}
 
