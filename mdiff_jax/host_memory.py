@@ -1,0 +1,69 @@
+"""Keep the host memory that XLA:CPU frees, so that the next call reuses it instead of faulting in fresh pages.
+
+XLA:CPU allocates an executable's temporary buffer anew on every call: 439 MB for the ``tiny`` train step at
+batch 32, about 4 GB for the paper-size one. glibc's malloc serves a block that large with ``mmap`` (it is above
+the mmap threshold, and a worker thread's own arena cannot hold it at all), and ``free`` hands it back with
+``munmap``. Every call then touches fresh pages, and the kernel zero-fills each one on its first write: about
+1.0 million page faults and 4-5 s of system time per paper-size train step on the 2-core CI machine, ~25 % of
+the step's CPU time (``resource.getrusage``'s ``ru_minflt``; BUILD_NOTES, Training). The reference's own figures
+show the same effect for PyTorch: 6,300 ms per step with jemalloc against 9,000-13,000 ms with glibc's malloc.
+
+:func:`retain_freed_memory` sets three glibc malloc options for the process (``mallopt``):
+
+* ``M_ARENA_MAX = 1``: every thread allocates from the main arena, which can grow to any size;
+* ``M_MMAP_MAX = 0``: no block is served by ``mmap``, so none is unmapped on ``free``;
+* ``M_TRIM_THRESHOLD = -1``: ``free`` never returns the top of the heap to the kernel.
+
+The price is that the process keeps its peak heap until it exits, which is what a training or evaluation run
+wants: its next step needs the same buffers again. It is a process-wide setting, so the library never applies it
+by itself; the experiment programs do, when their package is imported (``experiments/__init__.py``), before JAX
+starts its threads. Set ``MDIFF_RETAIN_FREED_MEMORY=0`` to leave malloc as it is. Other C libraries (musl,
+macOS, Windows) have no ``mallopt``; there the call does nothing and says so.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import os
+import platform
+
+# mallopt parameter numbers from glibc's <malloc.h>.
+M_TRIM_THRESHOLD = -1
+M_MMAP_MAX = -4
+M_ARENA_MAX = -8
+
+OPT_OUT_ENV = "MDIFF_RETAIN_FREED_MEMORY"
+_GLIBC_OPTIONS = ((M_ARENA_MAX, 1), (M_MMAP_MAX, 0), (M_TRIM_THRESHOLD, -1))
+
+_applied: bool | None = None
+
+
+def retain_freed_memory() -> bool:
+    """Sets the malloc options above once per process; returns whether they are in force.
+
+    Returns False, and logs why, where the C library is not glibc, where ``mallopt`` refuses an option, or where
+    the environment opts out with ``MDIFF_RETAIN_FREED_MEMORY=0``. Later calls return the first call's answer.
+    """
+    global _applied
+    if _applied is None:
+        _applied = _apply()
+    return _applied
+
+
+def _apply() -> bool:
+    if os.environ.get(OPT_OUT_ENV, "1").strip() == "0":
+        logging.info("%s=0: malloc keeps its defaults", OPT_OUT_ENV)
+        return False
+    libc_name, _ = platform.libc_ver()
+    if platform.system() != "Linux" or libc_name != "glibc":
+        logging.info("host_memory: the C library is %r, not glibc; malloc keeps its defaults", libc_name or "unknown")
+        return False
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    libc.mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    for option, value in _GLIBC_OPTIONS:
+        if libc.mallopt(option, value) != 1:
+            logging.warning("host_memory: glibc refused mallopt(%d, %d); freed memory may go back to the kernel", option, value)
+            return False
+    return True
