@@ -8,8 +8,9 @@ r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
 K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. the head), ``compile_s`` (first
 ``plan`` call), ``plan_all_over_plan`` (their ratio; the four are timed in turn, call by call) and
 ``compiler_options`` (the planner's XLA options, ``xla_options.planning_compiler_options``). ``train``:
-``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, ``examples_per_sec`` and the step's
-``compiler_options``. ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
+``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, ``examples_per_sec``, the step's
+``compiler_options`` (``config.train.ynn_fusion``) and ``host_memory_retained`` (``mdiff_jax.host_memory``, set by
+importing ``experiments``). ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
 synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
 GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts
 alone (one call, encoder included) and ``grpo_over_sampling``, the median per-round ratio of the two
@@ -29,6 +30,7 @@ from ml_collections import config_flags
 
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
+from mdiff_jax.host_memory import retain_freed_memory
 from mdiff_jax.model import network
 from mdiff_jax.planner import Planner, encode_and_condition
 from mdiff_jax.timing import time_in_turn
@@ -127,7 +129,8 @@ def benchmark_train(config, repeats: int, batch: int = 32) -> dict:
     step_ms = median_ms(one_step, repeats)
     return {"what": "train", "batch": batch, "train_step_ms": step_ms, "examples_per_sec": batch / step_ms * 1000.0,
             "compile_s": compile_s, "augment": bool(config.train.augment), "dropout": True,
-            "compiler_options": training_compiler_options() or {}}
+            "host_memory_retained": retain_freed_memory(),
+            "compiler_options": training_compiler_options(config.train.ynn_fusion) or {}}
 
 
 def benchmark_sim(config, repeats: int, batch: int = 16, num_steps: int = 149) -> dict:

@@ -9,8 +9,12 @@ options are set per compiled function (``jax.jit(..., compiler_options=...)``), 
 * **Planning** (batch 1): the denoiser's matmuls have 11 to 44 rows, where XLA's own Eigen dots are faster than
   YNNPACK: ``plan`` 38.4 against 42.5 ms, ``plan_all_strategies`` 60.6 against 82.0 ms. At 16 scenes per call the
   two are within noise.
-* **Training** (batch 32): YNNPACK for the dots only, not for the other fusions XLA's default gives it: a train
-  step of 8,044 ms against 10,028 with the default and 8,252 with Eigen dots (``tiny``: 665 / 738 / 711 ms).
+* **Training**: per config (``config.train.ynn_fusion``), because the best set depends on the model's size. With
+  the host memory retained (``mdiff_jax.host_memory``; session 13), the paper-size step at batch 32 is fastest with
+  XLA's default set (YNNPACK for dots, reductions and some elementwise fusions): 5,837 ms against 6,776 for the
+  dots only and 5,770 for dots and reductions. ``tiny`` at its batch of 16 is fastest with the dots only: 294 ms
+  against 334 with the default. (Session 12 measured before the memory was retained, when every step also paid
+  ~1 million page faults, and found the dots only best for both: 8,044 against 10,028 ms.)
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 CPU_PLANNING = {"xla_cpu_experimental_ynn_fusion_type": ""}  # no YNNPACK fusion at all: Eigen dots
-CPU_TRAINING = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
+XLA_DEFAULT = "xla_default"  # the value of ``config.train.ynn_fusion`` that sets no option
 
 
 @functools.cache
@@ -49,6 +53,13 @@ def planning_compiler_options() -> Optional[dict]:
     return _on_cpu(CPU_PLANNING)
 
 
-def training_compiler_options() -> Optional[dict]:
-    """The options the pre-training step (``training.pretrain.make_train_step``) compiles with."""
-    return _on_cpu(CPU_TRAINING)
+def training_compiler_options(ynn_fusion: str = XLA_DEFAULT) -> Optional[dict]:
+    """The options the pre-training step (``training.pretrain.make_train_step``) compiles with.
+
+    Args:
+        ynn_fusion: ``config.train.ynn_fusion``: ``"xla_default"`` for XLA's own choice, or the comma-separated
+            ``LIBRARY_FUSION_TYPE_*`` names to hand to YNNPACK (``""``: none, i.e. Eigen dots).
+    """
+    if ynn_fusion == XLA_DEFAULT:
+        return None
+    return _on_cpu({"xla_cpu_experimental_ynn_fusion_type": ynn_fusion})

@@ -37,4 +37,4 @@ def test_train_benchmark_reports_the_step_it_times():
     result = benchmark.benchmark_train(config, repeats=2, batch=4)
     assert result["batch"] == 4 and result["train_step_ms"] > 0
     assert result["examples_per_sec"] == pytest.approx(4 / result["train_step_ms"] * 1000.0)
-    assert result["compiler_options"] == (training_compiler_options() or {})
+    assert result["compiler_options"] == (training_compiler_options(config.train.ynn_fusion) or {})

@@ -14,7 +14,9 @@ def test_cpu_options_are_accepted_by_this_xla():
         assert xla_options.planning_compiler_options() is None
         return
     assert xla_options.planning_compiler_options() == xla_options.CPU_PLANNING
-    assert xla_options.training_compiler_options() == xla_options.CPU_TRAINING
+    assert xla_options.training_compiler_options() is None  # "xla_default"
+    dots_only = "LIBRARY_FUSION_TYPE_DOT"
+    assert xla_options.training_compiler_options(dots_only) == {"xla_cpu_experimental_ynn_fusion_type": dots_only}
 
 
 def test_an_option_xla_does_not_know_falls_back_to_the_defaults_with_a_warning(caplog):

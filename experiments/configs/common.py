@@ -33,6 +33,8 @@ def pretrain_config() -> ml_collections.ConfigDict:
     c.train.augment_prob = 0.5
     c.train.dropout = True  # dropout / drop-path at the model config's rates
     c.train.log_every = 50
+    # XLA:CPU's YNNPACK fusions for the train step (mdiff_jax.xla_options): XLA's default set is fastest at the paper's size
+    c.train.ynn_fusion = "xla_default"
     c.train.checkpoint_every = 1000
     c.train.keep_checkpoints = 3
     c.train.async_checkpoints = True

@@ -43,6 +43,7 @@ def get_config():
     c.train.warmup_epochs = 2
     c.train.ema_decay = 0.99  # a 100-step horizon: 0.999 would leave a seventh of the initial weights after 2,000 steps
     c.train.augment = False
+    c.train.ynn_fusion = "LIBRARY_FUSION_TYPE_DOT"  # YNNPACK for the dots only: 294 ms a step against 334 (xla_options)
     c.train.log_every = 25
     c.train.checkpoint_every = 250
     return c

@@ -62,7 +62,80 @@ class Linear(nn.Module):
         bias = self.param("bias", zeros, (self.features,))
         if axis == x.ndim - 1:
             return x @ kernel + bias
-        return jnp.tensordot(kernel, x, axes=([0], [0])) + bias.reshape((-1,) + (1,) * (x.ndim - 1))
+        return leading_axis_dense(x, kernel, bias)
+
+
+# Columns per chunk of the leading-axis weight gradient (64 rows x 8192 columns x 4 bytes = 2 MB per operand).
+WEIGHT_GRADIENT_CHUNK = 8192
+
+
+def _leading_axis_affine(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    return jnp.tensordot(kernel, x, axes=([0], [0])) + bias.reshape((-1,) + (1,) * (x.ndim - 1))
+
+
+@jax.custom_vjp
+def leading_axis_dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """out[j, ...] = sum_i kernel[i, j] x[i, ...] + bias[j]: a Linear on the leading axis, with its own backward pass.
+
+    The value is the plain contraction. The backward pass differs from autodiff's only in how it computes the
+    kernel gradient dK[i, j] = sum_n x[i, n] g[j, n] over the flattened trailing axes n, which in the token mixers
+    is long (B x items x channels, 286,720 for the paper's lanes at batch 32) while i and j are the 64 tokens. XLA:CPU
+    lowers autodiff's form by first writing one operand transposed, [n, 64], out of cache: in the paper-size train
+    step those transposes and the dots after them took ~2.6 s of its ~10 s of kernel time. On CPU this backward sums
+    the product over chunks of n (:func:`contract_trailing_in_chunks`), each transposed inside the cache, and takes
+    the bias gradient in the same pass. Elsewhere it is autodiff's contraction.
+    """
+    return _leading_axis_affine(x, kernel, bias)
+
+
+def _leading_axis_dense_fwd(x, kernel, bias):
+    return _leading_axis_affine(x, kernel, bias), (x, kernel)
+
+
+def _leading_axis_dense_bwd(residuals, g):
+    x, kernel = residuals
+    dx = jnp.tensordot(kernel, g, axes=([1], [0]))
+    kernel_grad, bias_grad = contract_trailing_in_chunks(x.reshape(x.shape[0], -1), g.reshape(g.shape[0], -1))
+    return dx, kernel_grad.astype(kernel.dtype), bias_grad.astype(kernel.dtype)
+
+
+leading_axis_dense.defvjp(_leading_axis_dense_fwd, _leading_axis_dense_bwd)
+
+
+def _chunk_count(length: int, chunk: int) -> int:
+    """The divisor of ``length`` that makes chunks nearest ``chunk`` long (within 4x), else 1 (no chunking)."""
+    if length < 2 * chunk:
+        return 1
+    divisors = [d for d in range(1, int(length**0.5) + 1) if length % d == 0]
+    divisors += [length // d for d in divisors]
+    best = min(divisors, key=lambda d: abs(np.log(length / d / chunk)))
+    return best if chunk / 4 <= length / best <= 4 * chunk else 1
+
+
+def contract_trailing_in_chunks(x: jax.Array, g: jax.Array, chunk: int = WEIGHT_GRADIENT_CHUNK):
+    """(x @ g.T, g.sum(1)) for x [I, N] and g [J, N] with N long: the kernel and bias gradients of a leading-axis
+    Linear.
+
+    On CPU the N axis is cut into chunks of about ``chunk`` columns and a ``fori_loop`` adds up the chunks' products
+    and sums, so each chunk's transpose stays in the cache (one [64, 286,720] x [64, 286,720] product: ~40 ms this
+    way, ~90 ms for the single dot with its transposed copy). The sum runs in a different order from the single dot,
+    so the result differs from it by float32 rounding. Off CPU, or where N has no divisor near ``chunk``, it is the
+    single contraction.
+    """
+    count = _chunk_count(x.shape[1], chunk) if jax.default_backend() == "cpu" else 1
+    if count == 1:
+        return jax.lax.dot_general(x, g, (((1,), (1,)), ((), ()))), jnp.sum(g, axis=1)
+    width = x.shape[1] // count
+
+    def add_chunk(i, sums):
+        x_chunk = jax.lax.dynamic_slice_in_dim(x, i * width, width, axis=1)
+        g_chunk = jax.lax.dynamic_slice_in_dim(g, i * width, width, axis=1)
+        product = jax.lax.dot_general(x_chunk, g_chunk, (((1,), (1,)), ((), ())))
+        return sums[0] + product, sums[1] + jnp.sum(g_chunk, axis=1)
+
+    dtype = jnp.result_type(x, g)
+    zeros_ = (jnp.zeros((x.shape[0], g.shape[0]), dtype), jnp.zeros((g.shape[0],), dtype))
+    return jax.lax.fori_loop(0, count, add_chunk, zeros_)
 
 
 def linear(features: int, *, name: Optional[str] = None) -> Linear:

@@ -58,7 +58,7 @@ def init_state(config, tx: optax.GradientTransformation, rng: jax.Array) -> dict
 
 def make_train_step(config, tx: optax.GradientTransformation, schedule):
     """Returns ``train_step(state, batch) -> (state, metrics)``, jitted with the state donated and
-    ``xla_options.training_compiler_options`` (YNNPACK for the dots only, on CPU)."""
+    ``xla_options.training_compiler_options(config.train.ynn_fusion)``."""
     loss_fn = objective.make_pretrain_loss(config)
     ema_decay = float(config.train.ema_decay)
 
@@ -77,7 +77,7 @@ def make_train_step(config, tx: optax.GradientTransformation, schedule):
         metrics = dict(aux, loss=loss, grad_norm=optax.global_norm(grads), lr=schedule(state["step"]))
         return new_state, metrics
 
-    return jax.jit(train_step, donate_argnums=0, compiler_options=training_compiler_options())
+    return jax.jit(train_step, donate_argnums=0, compiler_options=training_compiler_options(config.train.ynn_fusion))
 
 
 @dataclasses.dataclass

@@ -1,0 +1,47 @@
+"""The leading-axis Linear's own backward pass (``mdiff_jax.model.layers.leading_axis_dense``)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mdiff_jax.model.layers import (
+    WEIGHT_GRADIENT_CHUNK,
+    _chunk_count,
+    _leading_axis_affine,
+    contract_trailing_in_chunks,
+    leading_axis_dense,
+)
+
+
+def test_leading_axis_dense_backward_is_autodiffs_in_chunks():
+    """The token mixers' Linear: same value as the plain contraction, and gradients equal to autodiff's up to float32
+    summation order, with the kernel gradient summed over chunks of the trailing axes."""
+    x = jax.random.normal(jax.random.key(0), (16, 4, 32, 128))  # trailing length 16,384: two chunks of 8,192
+    assert _chunk_count(x[0].size, WEIGHT_GRADIENT_CHUNK) == 2
+    kernel = jax.random.normal(jax.random.key(1), (16, 12)) / 4
+    bias = jax.random.normal(jax.random.key(2), (12,))
+    weights = jax.random.normal(jax.random.key(3), (12,) + x.shape[1:])
+    np.testing.assert_array_equal(leading_axis_dense(x, kernel, bias), _leading_axis_affine(x, kernel, bias))
+
+    def loss(f):
+        return lambda *a: jnp.sum(jnp.tanh(f(*a)) * weights)
+
+    ours = jax.jit(jax.grad(loss(leading_axis_dense), (0, 1, 2)))(x, kernel, bias)
+    autodiff = jax.jit(jax.grad(loss(_leading_axis_affine), (0, 1, 2)))(x, kernel, bias)
+    for name, a, b in zip(("x", "kernel", "bias"), ours, autodiff):
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.abs(b).max()), err_msg=name)
+
+
+def test_chunked_contraction_and_its_chunk_choice():
+    assert _chunk_count(286_720, 8192) == 35  # the paper's lanes at batch 32: 64 tokens x (32 x 70 x 128)
+    assert _chunk_count(131_072, 8192) == 16
+    assert _chunk_count(16_000, 8192) == 1  # shorter than two chunks: one contraction
+    assert _chunk_count(2 * 65_537, 8192) == 1  # twice a prime: chunks of 2 or 65,537 columns are no use
+    x = jax.random.normal(jax.random.key(0), (5, 3 * 1024))
+    g = jax.random.normal(jax.random.key(1), (7, 3 * 1024))
+    product, sums = contract_trailing_in_chunks(x, g, chunk=1024)
+    np.testing.assert_allclose(product, np.asarray(x) @ np.asarray(g).T, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(sums, np.asarray(g).sum(1), rtol=1e-5, atol=1e-4)
