@@ -9,8 +9,8 @@ K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. 
 ``plan`` call), ``plan_all_over_plan`` (their ratio; the four are timed in turn, call by call) and
 ``compiler_options`` (the planner's XLA options, ``xla_options.planning_compiler_options``). ``train``:
 ``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, ``examples_per_sec``, the step's
-``compiler_options`` (``config.train.ynn_fusion``) and ``host_memory_retained`` (``mdiff_jax.host_memory``, set by
-importing ``experiments``). ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
+``compiler_options`` (``config.train.ynn_fusion``) and ``host_memory_retained`` (``mdiff_jax.host_memory``, set for
+``train`` as ``experiments.pretrain`` sets it). ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
 synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
 GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts
 alone (one call, encoder included) and ``grpo_over_sampling``, the median per-round ratio of the two
@@ -179,6 +179,7 @@ def main(argv):
     if _WHAT.value == "plan":
         result = benchmark_plan(config, _REPEATS.value, _BATCH.value or 1)
     elif _WHAT.value == "train":
+        retain_freed_memory()  # as experiments.pretrain does, before the first computation
         result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
     elif _WHAT.value == "grpo":
         result = benchmark_grpo(config, min(_REPEATS.value, 7), _BATCH.value or 8, _GRPO_CONFIG.value)

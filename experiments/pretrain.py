@@ -16,6 +16,7 @@ import json
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from mdiff_jax.host_memory import retain_freed_memory
 from mdiff_jax.training.console import quiet_libraries
 from mdiff_jax.training.pretrain import train_and_evaluate
 
@@ -27,6 +28,7 @@ flags.mark_flags_as_required(["config", "workdir"])
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+    retain_freed_memory()  # before JAX starts its threads: no per-step page faults (mdiff_jax.host_memory)
     quiet_libraries()
     summary = train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     print(json.dumps(summary, sort_keys=True))

@@ -14,11 +14,13 @@ show the same effect for PyTorch: 6,300 ms per step with jemalloc against 9,000-
 * ``M_MMAP_MAX = 0``: no block is served by ``mmap``, so none is unmapped on ``free``;
 * ``M_TRIM_THRESHOLD = -1``: ``free`` never returns the top of the heap to the kernel.
 
-The price is that the process keeps its peak heap until it exits, which is what a training or evaluation run
-wants: its next step needs the same buffers again. It is a process-wide setting, so the library never applies it
-by itself; the experiment programs do, when their package is imported (``experiments/__init__.py``), before JAX
-starts its threads. Set ``MDIFF_RETAIN_FREED_MEMORY=0`` to leave malloc as it is. Other C libraries (musl,
-macOS, Windows) have no ``mallopt``; there the call does nothing and says so.
+The price is that the process keeps its peak heap until it exits, which is what a training run wants: its next
+step needs the same buffers again. It is a process-wide setting, so the library never applies it by itself. The
+pre-training programs do, first thing in ``main`` (``experiments.pretrain``, ``experiments.benchmark --what=train``),
+before JAX starts its threads. Programs that plan do not: batch-1 planning is slower with it (paper config,
+``experiments.benchmark --what=plan`` alternated: ``plan_ms`` 53 / 47 ms without, 69 / 57 with; either half of the
+setting alone, the arena limit or no mmap and no trim, was as slow). Set ``MDIFF_RETAIN_FREED_MEMORY=0`` to leave
+malloc as it is. Other C libraries (musl, macOS, Windows) have no ``mallopt``; there the call does nothing and says so.
 """
 
 from __future__ import annotations
