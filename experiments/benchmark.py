@@ -28,9 +28,9 @@ import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
 
+from mdiff_jax import host_memory
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
-from mdiff_jax.host_memory import retain_freed_memory
 from mdiff_jax.model import network
 from mdiff_jax.planner import Planner, encode_and_condition
 from mdiff_jax.timing import time_in_turn
@@ -129,7 +129,7 @@ def benchmark_train(config, repeats: int, batch: int = 32) -> dict:
     step_ms = median_ms(one_step, repeats)
     return {"what": "train", "batch": batch, "train_step_ms": step_ms, "examples_per_sec": batch / step_ms * 1000.0,
             "compile_s": compile_s, "augment": bool(config.train.augment), "dropout": True,
-            "host_memory_retained": retain_freed_memory(),
+            "host_memory_retained": host_memory.retained(),
             "compiler_options": training_compiler_options(config.train.ynn_fusion) or {}}
 
 
@@ -179,7 +179,7 @@ def main(argv):
     if _WHAT.value == "plan":
         result = benchmark_plan(config, _REPEATS.value, _BATCH.value or 1)
     elif _WHAT.value == "train":
-        retain_freed_memory()  # as experiments.pretrain does, before the first computation
+        host_memory.retain_freed_memory()  # as experiments.pretrain does, before the first computation
         result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
     elif _WHAT.value == "grpo":
         result = benchmark_grpo(config, min(_REPEATS.value, 7), _BATCH.value or 8, _GRPO_CONFIG.value)

@@ -54,6 +54,11 @@ def retain_freed_memory() -> bool:
     return _applied
 
 
+def retained() -> bool:
+    """Whether :func:`retain_freed_memory` has put the options in force in this process (it applies nothing)."""
+    return _applied is True
+
+
 def _apply() -> bool:
     if os.environ.get(OPT_OUT_ENV, "1").strip() == "0":
         logging.info("%s=0: malloc keeps its defaults", OPT_OUT_ENV)

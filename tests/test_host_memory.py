@@ -71,3 +71,11 @@ def test_another_c_library_leaves_malloc_alone(monkeypatch, caplog):
     with caplog.at_level("INFO"):
         assert host_memory.retain_freed_memory() is False
     assert "'musl', not glibc" in caplog.text
+
+
+def test_asking_whether_it_is_retained_applies_nothing(monkeypatch):
+    monkeypatch.setattr(host_memory, "_applied", None)
+    assert host_memory.retained() is False
+    assert host_memory._applied is None  # a report (the train benchmark's) must not set malloc options itself
+    monkeypatch.setattr(host_memory, "_applied", True)
+    assert host_memory.retained() is True
