@@ -1,1 +1,0 @@
-"""The experiment programs (``python -m experiments.<name>``)."""

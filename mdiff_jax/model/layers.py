@@ -122,16 +122,18 @@ def contract_trailing_in_chunks(x: jax.Array, g: jax.Array, chunk: int = WEIGHT_
     so the result differs from it by float32 rounding. Off CPU, or where N has no divisor near ``chunk``, it is the
     single contraction.
     """
+    def product_and_sum(x_part, g_part):
+        return jax.lax.dot_general(x_part, g_part, (((1,), (1,)), ((), ()))), jnp.sum(g_part, axis=1)
+
     count = _chunk_count(x.shape[1], chunk) if jax.default_backend() == "cpu" else 1
     if count == 1:
-        return jax.lax.dot_general(x, g, (((1,), (1,)), ((), ()))), jnp.sum(g, axis=1)
+        return product_and_sum(x, g)
     width = x.shape[1] // count
 
     def add_chunk(i, sums):
-        x_chunk = jax.lax.dynamic_slice_in_dim(x, i * width, width, axis=1)
-        g_chunk = jax.lax.dynamic_slice_in_dim(g, i * width, width, axis=1)
-        product = jax.lax.dot_general(x_chunk, g_chunk, (((1,), (1,)), ((), ())))
-        return sums[0] + product, sums[1] + jnp.sum(g_chunk, axis=1)
+        product, total = product_and_sum(jax.lax.dynamic_slice_in_dim(x, i * width, width, axis=1),
+                                         jax.lax.dynamic_slice_in_dim(g, i * width, width, axis=1))
+        return sums[0] + product, sums[1] + total
 
     dtype = jnp.result_type(x, g)
     zeros_ = (jnp.zeros((x.shape[0], g.shape[0]), dtype), jnp.zeros((g.shape[0],), dtype))
