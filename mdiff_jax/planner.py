@@ -80,7 +80,7 @@ def plan_all_strategies(params, scene: Mapping, rng: jax.Array, *, config) -> ja
       [K, B, P, future_len, 4] in strategy-id order.
     """
     enc, cond = encode_and_condition(params, config, scene)
-    heads = [params["decoder"]["heads"][name] for name in network.strategy_names(config)]
+    heads = network.heads_in_order(params, config)
     k, (batch, agents) = len(heads), enc.current_states.shape[:2]
 
     def denoise_fn(x_t, t):

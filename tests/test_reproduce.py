@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import ml_collections
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,6 +92,14 @@ def test_results_json_has_the_three_tables(run):
     assert [c["claim"] for c in results["orderings"]] == [c["claim"] for c in reproduce.orderings(reproduce.PAPER)]
     assert all(isinstance(c["holds"], bool) for c in results["orderings"])
     assert isinstance(results["orderings"][3]["within_noise"], bool)  # the run's scenario count reached the check
+    # Every Table 3 point keeps its per-scenario closed-loop scores, whose mean is its score; the claim's paired
+    # standard error comes from them.
+    for points in results["table3"].values():
+        for point in points.values():
+            scores = point["scenario_scores"]
+            assert len(scores) == results["meta"]["table3_num_scenarios"]
+            assert abs(sum(scores) / len(scores) - point["score"]) < 1e-2
+    assert results["orderings"][3]["paired_se"] >= 0.0
     meta = results["meta"]
     assert meta["profile"] == "full" and meta["table3_epoch_steps"] == 1 and meta["skipped_stages"] == []
     assert set(meta["stage_wall_s"]) == set(reproduce_run.STAGES)
@@ -159,6 +168,31 @@ def test_a_score_margin_below_one_scenario_is_flagged_as_noise():
         claim = reproduce.orderings(results)[3]
         assert claim["holds"] and claim["within_noise"] is noisy
         assert ("within noise" in reproduce.results_markdown(results)) is noisy
+
+
+def test_the_score_claim_noise_is_the_paired_standard_error_over_scenarios():
+    results = json.loads(json.dumps({k: reproduce.PAPER[k] for k in ("table1", "table3")}))
+    results["meta"] = {"table3_num_scenarios": 100}  # one scenario = 1 point: the paired error decides
+    explicit, implicit = results["table3"]["explicit"], results["table3"]["implicit"]
+    first = [50.0] * 100
+    consistent = [50.0 - 3.0] * 100  # every scenario loses 3 points: margin 3, no spread
+    spread = [50.0 - 3.0 + (30.0 if i % 2 else -30.0) for i in range(100)]  # same mean, +-30 per scenario
+    for last, noisy in ((consistent, False), (spread, True)):
+        for rows, scores in ((explicit, last), (implicit, first)):
+            rows["0"].update(score=50.0, scenario_scores=first)
+            rows["20"].update(score=sum(scores) / 100, scenario_scores=scores)
+        claim = reproduce.orderings(results)[3]
+        assert claim["holds"] and claim["within_noise"] is noisy
+        expected = float(np.std(np.subtract(first, last), ddof=1) / 10.0)
+        assert abs(claim["paired_se"] - expected) < 1e-9 and "paired standard error" in claim["detail"]
+    # Where the implicit design loses score too, the margin is the difference of the two falls, scenario by
+    # scenario: here implicit loses 1 point with the same +-30 pattern, so the margin of 2 points has no spread.
+    implicit["20"]["scenario_scores"] = [s + 2.0 for s in spread]
+    implicit["20"]["score"] = sum(implicit["20"]["scenario_scores"]) / 100
+    claim = reproduce.orderings(results)[3]
+    assert "margin 2.00" in claim["detail"]
+    assert claim["paired_se"] < 1e-9 and claim["holds"] and not claim["within_noise"]
+    assert reproduce.paired_standard_error([1.0]) is None  # one scenario has no spread estimate
 
 
 def _sweep_points(*points):

@@ -19,6 +19,8 @@ from __future__ import annotations
 import itertools
 import math
 
+import numpy as np
+
 from mdiff_jax.eval.closed_loop_eval import BASELINES, COLUMNS as TABLE2_COLUMNS
 
 TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct")
@@ -80,13 +82,38 @@ def table2_rows(closed_loop_result: dict) -> dict:
 POINT_COLUMNS = ("jerk", "collision_rate", "offroad_rate")  # recorded beside a point's speed and score (rates in %)
 
 
-def behaviour_point(stats: dict, score: float, steps: int) -> dict:
+def behaviour_point(stats: dict, score: float, steps: int, scenario_scores=None) -> dict:
     """A Table 3 / trade-off sweep point of a head after ``steps`` GRPO steps: the open-loop average speed (m/s;
     ``stats`` is :func:`mdiff_jax.eval.head_eval.evaluate_head`'s result), the closed-loop score (x100), and the
-    head's open-loop jerk and collision / off-road rates."""
+    head's open-loop jerk and collision / off-road rates. ``scenario_scores`` (x100, one per closed-loop scenario,
+    in scenario order) are kept as ``"scenario_scores"``: every point of a run is scored on the same scenarios, so
+    two points can be compared scenario by scenario (:func:`paired_standard_error`)."""
     point = {"avg_speed": float(stats["velocity"]), "score": float(score)}
     point.update({c: float(stats[c]) for c in POINT_COLUMNS})
+    if scenario_scores is not None:
+        point["scenario_scores"] = [float(s) for s in scenario_scores]
     return dict(point, steps=int(steps))
+
+
+def paired_standard_error(differences) -> float | None:
+    """The standard error of the mean of per-scenario differences (sample standard deviation / sqrt(N)); None
+    below two scenarios."""
+    d = np.asarray(differences, np.float64)
+    return float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size >= 2 else None
+
+
+def _score_margin_differences(design_rows: dict, implicit_falls: bool) -> np.ndarray | None:
+    """Per scenario, the terms whose mean is the Table 3 score claim's margin: explicit fall - implicit fall where
+    the implicit design's score falls (``implicit_falls``), else the explicit fall alone. None unless the first and
+    last points of both designs have scenario scores of one length."""
+    explicit, implicit = design_rows["explicit"], design_rows["implicit"]
+    first = explicit[_epochs(explicit)[0]].get("scenario_scores")
+    lasts = [rows[_epochs(rows)[-1]].get("scenario_scores") for rows in (explicit, implicit)]
+    if first is None or any(s is None or len(s) != len(first) for s in lasts):
+        return None
+    first, explicit_last, implicit_last = (np.asarray(s, np.float64) for s in (first, *lasts))
+    explicit_fall, implicit_fall = first - explicit_last, first - implicit_last
+    return explicit_fall - implicit_fall if implicit_falls else explicit_fall
 
 
 def _epochs(design_rows: dict) -> list[str]:
@@ -108,7 +135,10 @@ def orderings(results: dict) -> list[dict]:
     with implicit ones (first to last epoch). A Table 3 claim needs the explicit fall to be a fall (> 0): when
     neither design costs any score, "explicit costs more" does not hold, whatever the noise between two gains.
     Where ``results['meta']`` gives Table 3's number of scenarios N, the score claim also has ``within_noise``:
-    True when its margin is less than one scenario's full swing, 100 / N points (a lower bound on the noise).
+    True when its margin is less than the noise, the larger of one scenario's full swing (100 / N points) and, where
+    the points carry their scenario scores, twice the paired standard error of the margin over the N scenarios
+    (also returned, as ``paired_se``): the designs are scored on the same scenarios, so the margin is a mean of
+    per-scenario differences.
     """
     out = []
     t1 = results.get("table1", {})
@@ -137,8 +167,15 @@ def orderings(results: dict) -> list[dict]:
         if scenarios:
             one_scenario = 100.0 / scenarios
             margin = es - max(is_, 0.0)
-            score_claim["within_noise"] = bool(abs(margin) < one_scenario)
+            noise = one_scenario
             score_claim["detail"] += f"; margin {margin:.2f}, one scenario of {scenarios} = {one_scenario:.2f}"
+            differences = _score_margin_differences(t3, is_ > 0.0)
+            se = None if differences is None else paired_standard_error(differences)
+            if se is not None:
+                noise = max(noise, 2.0 * se)
+                score_claim["paired_se"] = se
+                score_claim["detail"] += f", paired standard error {se:.2f}"
+            score_claim["within_noise"] = bool(abs(margin) < noise)
         out.append(score_claim)
     return out
 

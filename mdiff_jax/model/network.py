@@ -629,7 +629,8 @@ def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
     return out.reshape(out.shape[:2] + (-1, 4))
 
 
-def _heads_in_order(params: Params, config) -> list:
+def heads_in_order(params: Params, config) -> list:
+    """The strategy heads' parameter subtrees in strategy-id order (``config.model.strategies``)."""
     heads = params["decoder"]["heads"]
     return [heads[name] for name in strategy_names(config)]
 
@@ -639,7 +640,7 @@ def apply_all_heads(params: Params, config, trunk_out: TrunkOutput) -> jax.Array
 
     The trunk (the expensive part) runs once; each head costs one FinalLayer.
     """
-    return jnp.stack([apply_head(h, trunk_out) for h in _heads_in_order(params, config)])
+    return jnp.stack([apply_head(h, trunk_out) for h in heads_in_order(params, config)])
 
 
 def apply_selected_head(params: Params, config, trunk_out: TrunkOutput, strategy_id) -> jax.Array:
@@ -660,7 +661,7 @@ def apply_selected_head(params: Params, config, trunk_out: TrunkOutput, strategy
     weights). A [B] id runs all heads and picks per sample; under ``vmap`` a batched scalar id becomes the same
     select.
     """
-    heads = _heads_in_order(params, config)
+    heads = heads_in_order(params, config)
     strategy_id = jnp.asarray(strategy_id, jnp.int32)
     if len(heads) == 1:
         return apply_head(heads[0], trunk_out)

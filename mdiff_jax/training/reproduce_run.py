@@ -291,11 +291,12 @@ class Reproduction:
             log=lambda name, row: logging.info("  %s: score %.2f, mean speed %.2f m/s", name, row["score"],
                                                row["mean_speed"]))
 
-    def head_score(self, params, strategy: str, num_scenarios: int) -> float:
-        """A head's non-reactive closed-loop score on the first ``num_scenarios`` held-out scenarios (x100)."""
+    def head_score(self, params, strategy: str, num_scenarios: int) -> tuple[float, list]:
+        """A head's non-reactive closed-loop score on the first ``num_scenarios`` held-out scenarios (x100), and its
+        score on each of them."""
         result = self.closed_loop(self.model_config, params, num_scenarios, False, strategies=(strategy,),
                                   baselines=False)
-        return result["strategies"][strategy]["score"]
+        return result["strategies"][strategy]["score"], result["per_scenario_score"][strategy]
 
     def transferred_point(self, g, num_scenarios: int) -> dict:
         """The behaviour / score point of ``g.strategy``'s head before GRPO (the transferred head), evaluated as
@@ -307,7 +308,8 @@ class Reproduction:
         run_config, e = make_run_config(g, self.dir("heads")), g.eval
         stats = evaluate_head(run_config, self.params("heads"), g.strategy, self.data.eval, num=int(e.num_scenes),
                               batch_size=int(e.batch_size), seed=int(e.seed))
-        return behaviour_point(stats, self.head_score(self.params("heads"), g.strategy, num_scenarios), steps=0)
+        score, scenario_scores = self.head_score(self.params("heads"), g.strategy, num_scenarios)
+        return behaviour_point(stats, score, steps=0, scenario_scores=scenario_scores)
 
     def trained_point(self, g, directory: Path, steps: int, num_scenarios: int) -> dict:
         """The point of ``g``'s GRPO run in ``directory`` after ``steps`` steps: the run is started or extended to
@@ -326,8 +328,9 @@ class Reproduction:
             raise RuntimeError(f"{directory}: the GRPO run is at step {summary['steps']}, not at step {steps}: use "
                                "a new --workdir")
         _, params = run_dir.load_params(directory)
-        return dict(behaviour_point(summary["after"], self.head_score(params, g.strategy, num_scenarios),
-                                    steps=steps), reward=summary["reward_after"])
+        score, scenario_scores = self.head_score(params, g.strategy, num_scenarios)
+        return dict(behaviour_point(summary["after"], score, steps=steps, scenario_scores=scenario_scores),
+                    reward=summary["reward_after"])
 
     def curves(self, directory: Path, configs: dict, lengths: dict, num_scenarios: int) -> dict:
         """``{run: {label: point}}``: each GRPO config of ``configs`` run in ``directory/<run>`` and scored after
