@@ -1,4 +1,5 @@
-"""The leading-axis Linear's own backward pass (``mdiff_jax.model.layers.leading_axis_dense``)."""
+"""The layers with their own backward pass: the leading-axis Linear (``mdiff_jax.model.layers.leading_axis_dense``)
+and the LayerNorm (``layer_norm_affine``)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,10 @@ from mdiff_jax.model.layers import (
     WEIGHT_GRADIENT_CHUNK,
     _chunk_count,
     _leading_axis_affine,
+    LAYER_NORM_EPS,
+    LayerNorm,
     contract_trailing_in_chunks,
+    layer_norm_affine,
     leading_axis_dense,
 )
 
@@ -45,3 +49,40 @@ def test_chunked_contraction_and_its_chunk_choice():
     product, sums = contract_trailing_in_chunks(x, g, chunk=1024)
     np.testing.assert_allclose(product, np.asarray(x) @ np.asarray(g).T, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(sums, np.asarray(g).sum(1), rtol=1e-5, atol=1e-4)
+
+
+def _autodiff_layer_norm(x, scale, bias):
+    """The LayerNorm formula as PyTorch writes it, left to autodiff."""
+    centred = x - jnp.mean(x, axis=-1, keepdims=True)
+    variance = jnp.mean(centred * centred, axis=-1, keepdims=True)
+    return centred * jax.lax.rsqrt(variance + LAYER_NORM_EPS) * scale + bias
+
+
+def test_layer_norm_backward_is_the_closed_form_of_autodiffs():
+    """Same value as the module always computed (parity does not move) and gradients equal to autodiff's of the plain
+    formula up to float32 summation order, for x, scale and bias; the module's parameters get them too."""
+    x = 3.0 * jax.random.normal(jax.random.key(0), (4, 6, 48)) + 1.5
+    scale = 1.0 + jax.random.normal(jax.random.key(1), (48,)) / 4
+    bias = jax.random.normal(jax.random.key(2), (48,))
+    weights = jax.random.normal(jax.random.key(3), x.shape)
+    np.testing.assert_allclose(layer_norm_affine(x, scale, bias), _autodiff_layer_norm(x, scale, bias),
+                               rtol=1e-5, atol=1e-5)
+    module_out = LayerNorm().apply({"params": {"scale": scale, "bias": bias}}, x)
+    np.testing.assert_array_equal(module_out, layer_norm_affine(x, scale, bias))
+
+    def loss(f):
+        return lambda *a: jnp.sum(jnp.sin(f(*a)) * weights)
+
+    ours = jax.jit(jax.grad(loss(layer_norm_affine), (0, 1, 2)))(x, scale, bias)
+    autodiff = jax.jit(jax.grad(loss(_autodiff_layer_norm), (0, 1, 2)))(x, scale, bias)
+    for name, a, b in zip(("x", "scale", "bias"), ours, autodiff):
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()), err_msg=name)
+    # The gradient w.r.t. x of a normalisation is orthogonal to the constant and to x_hat directions per row.
+    x_hat = layer_norm_affine(x, jnp.ones(48), jnp.zeros(48))
+    np.testing.assert_allclose(jnp.sum(ours[0], -1), 0.0, atol=1e-4)
+    np.testing.assert_allclose(jnp.sum(ours[0] * x_hat, -1), 0.0, atol=1e-3)
+    module_grads = jax.grad(lambda p: loss(lambda v: LayerNorm().apply({"params": p}, v))(x))(
+        {"scale": scale, "bias": bias})
+    np.testing.assert_allclose(module_grads["scale"], ours[1], rtol=1e-5, atol=1e-5)  # eager against jitted
+    np.testing.assert_allclose(module_grads["bias"], ours[2], rtol=1e-5, atol=1e-5)

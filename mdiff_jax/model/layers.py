@@ -151,6 +151,7 @@ class LayerNorm(nn.Module):
     Two-pass statistics, mean then the mean square of the centred input, as PyTorch. The means are written as
     products with a 1/d vector: XLA:CPU splits every ``reduce`` into a reduce-window + reduce pair, so a LayerNorm
     built on reductions costs about seven kernels, on products about four (the DiT has 15 LayerNorms per call).
+    The backward pass is written out (:func:`layer_norm_affine`).
     """
 
     @nn.compact
@@ -158,10 +159,52 @@ class LayerNorm(nn.Module):
         d = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (d,))
         bias = self.param("bias", zeros, (d,))
-        mean_vector = jnp.full((d, 1), 1.0 / d, x.dtype)
-        centred = x - x @ mean_vector
-        variance = (centred * centred) @ mean_vector
-        return centred * jax.lax.rsqrt(variance + LAYER_NORM_EPS) * scale + bias
+        return layer_norm_affine(x, scale, bias)
+
+
+def _mean_over_last(x: jax.Array) -> jax.Array:
+    """The mean over the last axis, kept as a length-1 axis, as a product with a 1/d vector (see :class:`LayerNorm`)."""
+    return x @ jnp.full((x.shape[-1], 1), 1.0 / x.shape[-1], x.dtype)
+
+
+def _normalized(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(x_hat, 1 / sigma): x_hat = (x - mean) / sqrt(var + eps) over the last axis, two-pass as PyTorch."""
+    centred = x - _mean_over_last(x)
+    inverse_std = jax.lax.rsqrt(_mean_over_last(centred * centred) + LAYER_NORM_EPS)
+    return centred * inverse_std, inverse_std
+
+
+@jax.custom_vjp
+def layer_norm_affine(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Array:
+    """y = x_hat * scale + bias over the last axis (:class:`LayerNorm`'s arithmetic), with its own backward pass.
+
+    The value is the plain formula, so parity does not move. The backward pass is the closed form
+    dx = (g_hat - mean(g_hat) - x_hat * mean(g_hat * x_hat)) / sigma with g_hat = g * scale,
+    d scale = sum(g * x_hat), d bias = sum(g) over all leading positions. Autodiff's reverse pass through the two
+    mean products and the rsqrt writes several more full-size intermediates; at the paper size, where the mixers'
+    LayerNorms act on [64, B x items, 128] activations, the written-out form took the train step from 4,581 to 4,024
+    ms (BUILD_NOTES, Training, session 14). It equals autodiff's gradient up to float32 summation order
+    (``tests/test_layers.py``).
+    """
+    x_hat, _ = _normalized(x)
+    return x_hat * scale + bias
+
+
+def _layer_norm_affine_fwd(x, scale, bias):
+    x_hat, inverse_std = _normalized(x)
+    return x_hat * scale + bias, (x_hat, inverse_std, scale)
+
+
+def _layer_norm_affine_bwd(residuals, g):
+    x_hat, inverse_std, scale = residuals
+    g_hat = g * scale
+    dx = inverse_std * (g_hat - _mean_over_last(g_hat) - x_hat * _mean_over_last(g_hat * x_hat))
+    rows_g, rows_x_hat = g.reshape(-1, g.shape[-1]), x_hat.reshape(-1, g.shape[-1])
+    ones = jnp.ones((rows_g.shape[0],), g.dtype)  # column sums as products, for the reason of _mean_over_last
+    return dx, (ones @ (rows_g * rows_x_hat)).astype(scale.dtype), (ones @ rows_g).astype(scale.dtype)
+
+
+layer_norm_affine.defvjp(_layer_norm_affine_fwd, _layer_norm_affine_bwd)
 
 
 def layer_norm(*, name: Optional[str] = None) -> LayerNorm:
