@@ -19,6 +19,19 @@ from mdiff_jax.model.layers import (
 )
 
 
+def _assert_gradients_match_autodiff(ours_fn, reference_fn, args, names, objective, rtol):
+    """Jitted gradients of objective(ours_fn(*args)) against autodiff's of objective(reference_fn(*args)), for every
+    argument: same shapes and dtypes, equal up to float32 summation order. Returns ours."""
+    def grads(f):
+        return jax.jit(jax.grad(lambda *a: objective(f(*a)), tuple(range(len(args)))))(*args)
+
+    ours, autodiff = grads(ours_fn), grads(reference_fn)
+    for name, a, b in zip(names, ours, autodiff):
+        assert a.shape == b.shape and a.dtype == b.dtype, name
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-5 * float(jnp.abs(b).max()), err_msg=name)
+    return ours
+
+
 def test_leading_axis_dense_backward_is_autodiffs_in_chunks():
     """The token mixers' Linear: same value as the plain contraction, and gradients equal to autodiff's up to float32
     summation order, with the kernel gradient summed over chunks of the trailing axes."""
@@ -29,14 +42,8 @@ def test_leading_axis_dense_backward_is_autodiffs_in_chunks():
     weights = jax.random.normal(jax.random.key(3), (12,) + x.shape[1:])
     np.testing.assert_array_equal(leading_axis_dense(x, kernel, bias), _leading_axis_affine(x, kernel, bias))
 
-    def loss(f):
-        return lambda *a: jnp.sum(jnp.tanh(f(*a)) * weights)
-
-    ours = jax.jit(jax.grad(loss(leading_axis_dense), (0, 1, 2)))(x, kernel, bias)
-    autodiff = jax.jit(jax.grad(loss(_leading_axis_affine), (0, 1, 2)))(x, kernel, bias)
-    for name, a, b in zip(("x", "kernel", "bias"), ours, autodiff):
-        assert a.shape == b.shape and a.dtype == b.dtype, name
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.abs(b).max()), err_msg=name)
+    _assert_gradients_match_autodiff(leading_axis_dense, _leading_axis_affine, (x, kernel, bias),
+                                     ("x", "kernel", "bias"), lambda y: jnp.sum(jnp.tanh(y) * weights), rtol=1e-5)
 
 
 def test_chunked_contraction_and_its_chunk_choice():
@@ -70,19 +77,16 @@ def test_layer_norm_backward_is_the_closed_form_of_autodiffs():
     module_out = LayerNorm().apply({"params": {"scale": scale, "bias": bias}}, x)
     np.testing.assert_array_equal(module_out, layer_norm_affine(x, scale, bias))
 
-    def loss(f):
-        return lambda *a: jnp.sum(jnp.sin(f(*a)) * weights)
+    def objective(y):
+        return jnp.sum(jnp.sin(y) * weights)
 
-    ours = jax.jit(jax.grad(loss(layer_norm_affine), (0, 1, 2)))(x, scale, bias)
-    autodiff = jax.jit(jax.grad(loss(_autodiff_layer_norm), (0, 1, 2)))(x, scale, bias)
-    for name, a, b in zip(("x", "scale", "bias"), ours, autodiff):
-        assert a.shape == b.shape and a.dtype == b.dtype, name
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()), err_msg=name)
+    ours = _assert_gradients_match_autodiff(layer_norm_affine, _autodiff_layer_norm, (x, scale, bias),
+                                            ("x", "scale", "bias"), objective, rtol=1e-4)
     # The gradient w.r.t. x of a normalisation is orthogonal to the constant and to x_hat directions per row.
     x_hat = layer_norm_affine(x, jnp.ones(48), jnp.zeros(48))
     np.testing.assert_allclose(jnp.sum(ours[0], -1), 0.0, atol=1e-4)
     np.testing.assert_allclose(jnp.sum(ours[0] * x_hat, -1), 0.0, atol=1e-3)
-    module_grads = jax.grad(lambda p: loss(lambda v: LayerNorm().apply({"params": p}, v))(x))(
+    module_grads = jax.grad(lambda p: objective(LayerNorm().apply({"params": p}, x)))(
         {"scale": scale, "bias": bias})
     np.testing.assert_allclose(module_grads["scale"], ours[1], rtol=1e-5, atol=1e-5)  # eager against jitted
     np.testing.assert_allclose(module_grads["bias"], ours[2], rtol=1e-5, atol=1e-5)
