@@ -74,7 +74,7 @@ def make_train_step(config, tx: optax.GradientTransformation, schedule):
             opt_state=opt_state,
             step=state["step"] + 1,
         )
-        metrics = dict(aux, loss=loss, grad_norm=optax.global_norm(grads), lr=schedule(state["step"]))
+        metrics = dict(aux, loss=loss, grad_norm=optax.tree.norm(grads), lr=schedule(state["step"]))
         return new_state, metrics
 
     return jax.jit(train_step, donate_argnums=0, compiler_options=training_compiler_options(config.train.ynn_fusion))
