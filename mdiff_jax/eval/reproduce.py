@@ -82,7 +82,7 @@ def table2_rows(closed_loop_result: dict) -> dict:
 POINT_COLUMNS = ("jerk", "collision_rate", "offroad_rate")  # recorded beside a point's speed and score (rates in %)
 
 
-def behaviour_point(stats: dict, score: float, steps: int, scenario_scores=None) -> dict:
+def behaviour_point(stats: dict, score: float, steps: int, scenario_scores) -> dict:
     """A Table 3 / trade-off sweep point of a head after ``steps`` GRPO steps: the open-loop average speed (m/s;
     ``stats`` is :func:`mdiff_jax.eval.head_eval.evaluate_head`'s result), the closed-loop score (x100), and the
     head's open-loop jerk and collision / off-road rates. ``scenario_scores`` (x100, one per closed-loop scenario,
@@ -90,9 +90,7 @@ def behaviour_point(stats: dict, score: float, steps: int, scenario_scores=None)
     two points can be compared scenario by scenario (:func:`paired_standard_error`)."""
     point = {"avg_speed": float(stats["velocity"]), "score": float(score)}
     point.update({c: float(stats[c]) for c in POINT_COLUMNS})
-    if scenario_scores is not None:
-        point["scenario_scores"] = [float(s) for s in scenario_scores]
-    return dict(point, steps=int(steps))
+    return dict(point, scenario_scores=[float(s) for s in scenario_scores], steps=int(steps))
 
 
 def paired_standard_error(differences) -> float | None:

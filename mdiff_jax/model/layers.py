@@ -186,8 +186,7 @@ def layer_norm_affine(x: jax.Array, scale: jax.Array, bias: jax.Array) -> jax.Ar
     ms (BUILD_NOTES, Training, session 14). It equals autodiff's gradient up to float32 summation order
     (``tests/test_layers.py``).
     """
-    x_hat, _ = _normalized(x)
-    return x_hat * scale + bias
+    return _layer_norm_affine_fwd(x, scale, bias)[0]
 
 
 def _layer_norm_affine_fwd(x, scale, bias):
