@@ -1,5 +1,5 @@
-"""The layers with their own backward pass: the leading-axis Linear (``mdiff_jax.model.layers.leading_axis_dense``)
-and the LayerNorm (``layer_norm_affine``)."""
+"""The layers with their own backward pass: the leading-axis Linear (``mdiff_jax.model.layers.leading_axis_dense``),
+the LayerNorm (``layer_norm_affine``) and the hashed dropout (``hashed_dropout``)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ from mdiff_jax.model.layers import (
     _leading_axis_affine,
     LAYER_NORM_EPS,
     LayerNorm,
+    bernoulli_mask,
     contract_trailing_in_chunks,
+    hashed_dropout,
     layer_norm_affine,
     leading_axis_dense,
 )
@@ -90,3 +92,26 @@ def test_layer_norm_backward_is_the_closed_form_of_autodiffs():
         {"scale": scale, "bias": bias})
     np.testing.assert_allclose(module_grads["scale"], ours[1], rtol=1e-5, atol=1e-5)  # eager against jitted
     np.testing.assert_allclose(module_grads["bias"], ours[2], rtol=1e-5, atol=1e-5)
+
+
+def test_hashed_dropout_recomputes_its_mask_for_autodiffs_gradient():
+    """The dropout that hashes its mask again in the backward pass: the value of ``where(mask, x / p, 0)`` with
+    ``bernoulli_mask``'s mask, and a gradient equal to autodiff's through the same mask, bit for bit; the mask is not
+    among the forward pass's residuals."""
+    key = jax.random.key(7)
+    x = jax.random.normal(jax.random.key(0), (32, 5, 24))
+    weights = jax.random.normal(jax.random.key(1), x.shape)
+    seed = jax.random.bits(key, (2,), jnp.uint32)
+    keep = bernoulli_mask(key, 0.9, x.shape)
+
+    def plain(x):
+        return jnp.where(keep, x / jnp.float32(0.9), jnp.float32(0.0))
+
+    np.testing.assert_array_equal(hashed_dropout(x, seed, 0.9), plain(x))
+    ours, vjp = jax.vjp(lambda x: hashed_dropout(jnp.sin(x), seed, 0.9), x)
+    expected, plain_vjp = jax.vjp(lambda x: plain(jnp.sin(x)), x)
+    np.testing.assert_array_equal(ours, expected)
+    np.testing.assert_array_equal(vjp(weights)[0], plain_vjp(weights)[0])
+    residual_shapes = [r.shape for r in jax.tree.leaves(vjp)]
+    assert keep.shape in residual_shapes  # sin's cos(x), not a mask
+    assert not any(r.dtype == jnp.bool_ for r in jax.tree.leaves(vjp))

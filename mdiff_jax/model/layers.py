@@ -18,6 +18,7 @@ needs no rng (``shared/design/reference_architecture.md`` section 4).
 
 from __future__ import annotations
 
+import functools
 from typing import Optional
 
 import flax.linen as nn
@@ -290,7 +291,15 @@ def hashed_bits(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     ``jax.random.bernoulli`` (threefry), which made dropout a third of the paper-size train step. Indices wrap
     modulo 2^32, so tensors above 4G elements would repeat the mask (far beyond any activation here).
     """
-    seed = jax.random.bits(key, (2,), jnp.uint32)
+    return _index_hash(_seed_words(key), shape)
+
+
+def _seed_words(key: jax.Array) -> jax.Array:
+    return jax.random.bits(key, (2,), jnp.uint32)
+
+
+def _index_hash(seed: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """:func:`hashed_bits` from its two seed words."""
     index = jnp.zeros(shape, jnp.uint32)
     stride = 1
     for axis in reversed(range(len(shape))):
@@ -299,17 +308,47 @@ def hashed_bits(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     return _murmur3_finalizer(_murmur3_finalizer(index * jnp.uint32(0x9E3779B9) + seed[0]) ^ seed[1])
 
 
+def _keep_mask(seed: jax.Array, keep_prob: float, shape: tuple[int, ...]) -> jax.Array:
+    threshold = min(int(round(keep_prob * 2.0**32)), 2**32 - 1)
+    return _index_hash(seed, shape) < jnp.uint32(threshold)
+
+
 def bernoulli_mask(key: jax.Array, keep_prob: float, shape: tuple[int, ...]) -> jax.Array:
     """Boolean mask, True with probability ``keep_prob`` (to within 2^-32), from :func:`hashed_bits`."""
-    threshold = min(int(round(keep_prob * 2.0**32)), 2**32 - 1)
-    return hashed_bits(key, shape) < jnp.uint32(threshold)
+    return _keep_mask(_seed_words(key), keep_prob, shape)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def hashed_dropout(x: jax.Array, seed: jax.Array, keep_prob: float) -> jax.Array:
+    """Inverted dropout of x with the mask of :func:`bernoulli_mask` for the seed words ``seed`` [2] uint32.
+
+    The map is linear and diagonal in x, so its backward pass is the same map applied to the cotangent. The custom
+    VJP keeps only the two seed words between the passes and hashes the mask again in the backward pass, fused into
+    the cotangent's consumer, where autodiff keeps the whole boolean mask: writing and re-reading those masks was
+    ~200 ms of the paper-size train step's ~3.7 s (in-process A/B, session 15). Values and gradients are
+    autodiff's bit for bit.
+    """
+    keep = _keep_mask(seed, keep_prob, x.shape)
+    return jnp.where(keep, x / jnp.asarray(keep_prob, x.dtype), jnp.zeros((), x.dtype))
+
+
+def _hashed_dropout_fwd(x, seed, keep_prob):
+    return hashed_dropout(x, seed, keep_prob), seed
+
+
+def _hashed_dropout_bwd(keep_prob, seed, g):
+    return hashed_dropout(g, seed, keep_prob), None
+
+
+hashed_dropout.defvjp(_hashed_dropout_fwd, _hashed_dropout_bwd)
 
 
 class Dropout(nn.Module):
     """``torch.nn.Dropout(rate)``: zero each element with probability ``rate``, scale survivors by 1/(1 - rate).
 
     Same semantics as ``flax.linen.Dropout`` (rng collection ``'dropout'``, identity when not training); the mask
-    comes from :func:`bernoulli_mask` rather than ``jax.random.bernoulli``, for speed (see :func:`hashed_bits`).
+    comes from :func:`bernoulli_mask` rather than ``jax.random.bernoulli``, for speed (see :func:`hashed_bits` and
+    :func:`hashed_dropout`).
     """
 
     rate: float
@@ -320,9 +359,7 @@ class Dropout(nn.Module):
             return x
         if self.rate >= 1.0:
             return jnp.zeros_like(x)
-        keep_prob = 1.0 - self.rate
-        keep = bernoulli_mask(self.make_rng("dropout"), keep_prob, x.shape)
-        return jnp.where(keep, x / jnp.asarray(keep_prob, x.dtype), jnp.zeros((), x.dtype))
+        return hashed_dropout(x, _seed_words(self.make_rng("dropout")), 1.0 - self.rate)
 
 
 class DropPath(nn.Module):
