@@ -1,5 +1,5 @@
 """The layers with their own backward pass: the leading-axis Linear (``mdiff_jax.model.layers.leading_axis_dense``),
-the LayerNorm (``layer_norm_affine``) and the hashed dropout (``hashed_dropout``)."""
+the last-axis Linear over many rows (``many_rows_dense``), the LayerNorm (``layer_norm_affine``) and the hashed dropout (``hashed_dropout``)."""
 
 from __future__ import annotations
 
@@ -8,16 +8,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from mdiff_jax.model.layers import (
+    ROW_CHUNK,
     WEIGHT_GRADIENT_CHUNK,
     _chunk_count,
     _leading_axis_affine,
     LAYER_NORM_EPS,
     LayerNorm,
+    Linear,
     bernoulli_mask,
-    contract_trailing_in_chunks,
+    contract_in_chunks,
     hashed_dropout,
     layer_norm_affine,
     leading_axis_dense,
+    many_rows_dense,
 )
 
 
@@ -55,9 +58,42 @@ def test_chunked_contraction_and_its_chunk_choice():
     assert _chunk_count(2 * 65_537, 8192) == 1  # twice a prime: chunks of 2 or 65,537 columns are no use
     x = jax.random.normal(jax.random.key(0), (5, 3 * 1024))
     g = jax.random.normal(jax.random.key(1), (7, 3 * 1024))
-    product, sums = contract_trailing_in_chunks(x, g, chunk=1024)
+    product, sums = contract_in_chunks(x, g, axis=1, chunk=1024)
     np.testing.assert_allclose(product, np.asarray(x) @ np.asarray(g).T, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(sums, np.asarray(g).sum(1), rtol=1e-5, atol=1e-4)
+    product, sums = contract_in_chunks(x.T, g.T, axis=0, chunk=1024)
+    np.testing.assert_allclose(product, np.asarray(x) @ np.asarray(g).T, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(sums, np.asarray(g).sum(1), rtol=1e-5, atol=1e-4)
+
+
+def _plain_dense(x, kernel, bias):
+    return x @ kernel + bias
+
+
+def test_many_rows_dense_backward_is_autodiffs_in_row_chunks():
+    """The channel mixers' Linear: the plain value, and gradients equal to autodiff's up to float32 summation order,
+    with the kernel gradient summed over chunks of rows."""
+    x = jax.random.normal(jax.random.key(0), (8, 4, 256, 24))  # 8,192 rows: two chunks of 4,096
+    assert _chunk_count(x.size // x.shape[-1], ROW_CHUNK) == 2
+    kernel = jax.random.normal(jax.random.key(1), (24, 20)) / 4
+    bias = jax.random.normal(jax.random.key(2), (20,))
+    weights = jax.random.normal(jax.random.key(3), x.shape[:-1] + (20,))
+    np.testing.assert_array_equal(many_rows_dense(x, kernel, bias), _plain_dense(x, kernel, bias))
+    _assert_gradients_match_autodiff(many_rows_dense, _plain_dense, (x, kernel, bias), ("x", "kernel", "bias"),
+                                     lambda y: jnp.sum(jnp.tanh(y) * weights), rtol=1e-5)
+
+
+def test_linear_takes_the_chunked_backward_only_for_many_rows():
+    """A last-axis Linear over rows that fill two chunks differentiates through ``many_rows_dense``'s loop; a small
+    one (the DiT's, the heads') keeps autodiff's single contraction. The values are the same expression either way."""
+    def kernel_gradient_has_loop(rows):
+        x = jnp.ones((rows, 16))
+        params = Linear(8).init(jax.random.key(0), x)
+        objective = lambda p: jnp.sum(Linear(8).apply(p, x) ** 2)
+        return "scan" in str(jax.make_jaxpr(jax.grad(objective))(params))  # fori_loop with static bounds
+
+    assert kernel_gradient_has_loop(2 * ROW_CHUNK)
+    assert not kernel_gradient_has_loop(2 * ROW_CHUNK - 1)
 
 
 def _autodiff_layer_norm(x, scale, bias):

@@ -61,13 +61,17 @@ class Linear(nn.Module):
             raise ValueError(f"Linear maps the first or the last axis, got axis {self.axis} of a {x.ndim}-d input")
         kernel = self.param("kernel", xavier_uniform, (x.shape[axis], self.features))
         bias = self.param("bias", zeros, (self.features,))
-        if axis == x.ndim - 1:
-            return x @ kernel + bias
-        return leading_axis_dense(x, kernel, bias)
+        if axis == 0:
+            return leading_axis_dense(x, kernel, bias)
+        if _gradient_chunks(x.size // x.shape[-1], ROW_CHUNK) > 1:
+            return many_rows_dense(x, kernel, bias)
+        return x @ kernel + bias
 
 
-# Columns per chunk of the leading-axis weight gradient (64 rows x 8192 columns x 4 bytes = 2 MB per operand).
+# Chunks of the long axis of a kernel gradient: 2 MB per operand at the paper's widths (64 tokens x 8,192 columns for
+# the token mixers, 4,096 rows x 128 channels for the channel mixers).
 WEIGHT_GRADIENT_CHUNK = 8192
+ROW_CHUNK = 4096
 
 
 def _leading_axis_affine(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
@@ -83,8 +87,8 @@ def leading_axis_dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.
     is long (B x items x channels, 286,720 for the paper's lanes at batch 32) while i and j are the 64 tokens. XLA:CPU
     lowers autodiff's form by first writing one operand transposed, [n, 64], out of cache: in the paper-size train
     step those transposes and the dots after them took ~2.6 s of its ~10 s of kernel time. On CPU this backward sums
-    the product over chunks of n (:func:`contract_trailing_in_chunks`), each transposed inside the cache, and takes
-    the bias gradient in the same pass. Elsewhere it is autodiff's contraction.
+    the product over chunks of n (:func:`contract_in_chunks`), each transposed inside the cache, and takes the bias
+    gradient in the same pass. Elsewhere it is autodiff's contraction.
     """
     return _leading_axis_affine(x, kernel, bias)
 
@@ -96,11 +100,40 @@ def _leading_axis_dense_fwd(x, kernel, bias):
 def _leading_axis_dense_bwd(residuals, g):
     x, kernel = residuals
     dx = jnp.tensordot(kernel, g, axes=([1], [0]))
-    kernel_grad, bias_grad = contract_trailing_in_chunks(x.reshape(x.shape[0], -1), g.reshape(g.shape[0], -1))
+    kernel_grad, bias_grad = contract_in_chunks(x.reshape(x.shape[0], -1), g.reshape(g.shape[0], -1), axis=1,
+                                                chunk=WEIGHT_GRADIENT_CHUNK)
     return dx, kernel_grad.astype(kernel.dtype), bias_grad.astype(kernel.dtype)
 
 
 leading_axis_dense.defvjp(_leading_axis_dense_fwd, _leading_axis_dense_bwd)
+
+
+@jax.custom_vjp
+def many_rows_dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """x @ kernel + bias, a last-axis Linear over many rows (the channel mixers'), with its own backward pass.
+
+    The value and dx are autodiff's. The kernel gradient dK = sum_n x[n, :]^T g[n, :] runs over the rows n (B x
+    items x tokens: 143,360 for the paper's lanes at batch 32); XLA:CPU lowers autodiff's form by writing g
+    transposed, [128, n], out of cache first (~34 ms for each of the paper step's 18 such Linears). This backward
+    sums it over chunks of rows (:func:`contract_in_chunks`, axis 0) with the bias gradient in the same loop: paper
+    train step 3,578 -> 3,275 ms in turn (session 15). :class:`Linear` uses it only where the rows fill at least two
+    chunks, so small Linears (the DiT, the heads GRPO trains) keep autodiff's gradient.
+    """
+    return x @ kernel + bias
+
+
+def _many_rows_dense_fwd(x, kernel, bias):
+    return x @ kernel + bias, (x, kernel)
+
+
+def _many_rows_dense_bwd(residuals, g):
+    x, kernel = residuals
+    kernel_grad, bias_grad = contract_in_chunks(x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1]), axis=0,
+                                                chunk=ROW_CHUNK)
+    return g @ kernel.T, kernel_grad.astype(kernel.dtype), bias_grad.astype(kernel.dtype)
+
+
+many_rows_dense.defvjp(_many_rows_dense_fwd, _many_rows_dense_bwd)
 
 
 def _chunk_count(length: int, chunk: int) -> int:
@@ -113,31 +146,38 @@ def _chunk_count(length: int, chunk: int) -> int:
     return best if chunk / 4 <= length / best <= 4 * chunk else 1
 
 
-def contract_trailing_in_chunks(x: jax.Array, g: jax.Array, chunk: int = WEIGHT_GRADIENT_CHUNK):
-    """(x @ g.T, g.sum(1)) for x [I, N] and g [J, N] with N long: the kernel and bias gradients of a leading-axis
-    Linear.
+def _gradient_chunks(length: int, chunk: int) -> int:
+    """How many chunks :func:`contract_in_chunks` cuts an axis of ``length`` into here (1 off CPU)."""
+    return _chunk_count(length, chunk) if jax.default_backend() == "cpu" else 1
 
-    On CPU the N axis is cut into chunks of about ``chunk`` columns and a ``fori_loop`` adds up the chunks' products
-    and sums, so each chunk's transpose stays in the cache (one [64, 286,720] x [64, 286,720] product: ~40 ms this
+
+def contract_in_chunks(x: jax.Array, g: jax.Array, axis: int, chunk: int):
+    """The kernel and bias gradients of a Linear whose contraction axis is long: for 2-D x and g sharing the long
+    ``axis`` N, (x @ g.T, g.sum(1)) with axis 1 (x [I, N], g [J, N]: the leading-axis Linear), or (x.T @ g,
+    g.sum(0)) with axis 0 (x [N, I], g [N, J]: the last-axis Linear over many rows).
+
+    On CPU the N axis is cut into chunks of about ``chunk`` and a ``fori_loop`` adds up the chunks' products and
+    sums, so each chunk's transpose stays in the cache (one [64, 286,720] x [64, 286,720] product: ~40 ms this
     way, ~90 ms for the single dot with its transposed copy). The sum runs in a different order from the single dot,
     so the result differs from it by float32 rounding. Off CPU, or where N has no divisor near ``chunk``, it is the
     single contraction.
     """
     def product_and_sum(x_part, g_part):
-        return jax.lax.dot_general(x_part, g_part, (((1,), (1,)), ((), ()))), jnp.sum(g_part, axis=1)
+        return jax.lax.dot_general(x_part, g_part, (((axis,), (axis,)), ((), ()))), jnp.sum(g_part, axis=axis)
 
-    count = _chunk_count(x.shape[1], chunk) if jax.default_backend() == "cpu" else 1
+    count = _gradient_chunks(x.shape[axis], chunk)
     if count == 1:
         return product_and_sum(x, g)
-    width = x.shape[1] // count
+    width = x.shape[axis] // count
 
     def add_chunk(i, sums):
-        product, total = product_and_sum(jax.lax.dynamic_slice_in_dim(x, i * width, width, axis=1),
-                                         jax.lax.dynamic_slice_in_dim(g, i * width, width, axis=1))
+        product, total = product_and_sum(jax.lax.dynamic_slice_in_dim(x, i * width, width, axis=axis),
+                                         jax.lax.dynamic_slice_in_dim(g, i * width, width, axis=axis))
         return sums[0] + product, sums[1] + total
 
     dtype = jnp.result_type(x, g)
-    zeros_ = (jnp.zeros((x.shape[0], g.shape[0]), dtype), jnp.zeros((g.shape[0],), dtype))
+    other = 1 - axis
+    zeros_ = (jnp.zeros((x.shape[other], g.shape[other]), dtype), jnp.zeros((g.shape[other],), dtype))
     return jax.lax.fori_loop(0, count, add_chunk, zeros_)
 
 
