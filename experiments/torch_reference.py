@@ -15,8 +15,9 @@ the reference), and the reference's boolean indexing of valid items, so that its
 and parameter names are the reference ``state_dict()`` keys: the parity fixtures' ``params.npz`` loads with
 ``strict=True``. timm's ``Mlp``, ``DropPath`` and ``ModelEma`` are written out here (no timm).
 
-torch is not a project dependency: only this module and its test need it (``mdiff_jax.convert`` imports it lazily,
-for reading ``.pt`` checkpoints).
+torch is not a project dependency (``pip install -e '.[reference]'``): only this module and its test need it, and
+``mdiff_jax.convert``, lazily, for reading ``.pt`` checkpoints. The normalisation statistics are
+``mdiff_jax.data.normalization``'s.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import torch
 from absl import app, flags
 from torch import nn
 
+from mdiff_jax.data.normalization import STATE_MEAN, STATE_STD, normalize_observation
 from mdiff_jax.timing import time_in_turn
 
 _WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train"], "what to time")
@@ -62,20 +64,6 @@ class ReferenceConfig:
     encoder_drop_path_rate: float = 0.1
     decoder_drop_path_rate: float = 0.1
     alpha_planning_loss: float = 1.0
-
-
-# normalization.json of the reference (section 9): (mean, std) per channel; all-zero rows stay zero.
-_D = 20.0
-OBSERVATION_STATS = {
-    "ego_current_state": ((10.0,) + (0.0,) * 9, (_D, _D, 1, 1, _D, _D, _D, _D, 1, 1)),
-    "neighbor_agents_past": ((10.0,) + (0.0,) * 10, (_D, _D, 1, 1, _D, _D, _D, _D, 1, 1, 1)),
-    "static_objects": ((10.0,) + (0.0,) * 9, (_D, _D, 1, 1, _D, _D, 1, 1, 1, 1)),
-    "lanes": ((10.0,) + (0.0,) * 11, (_D,) * 8 + (1, 1, 1, 1)),
-    "route_lanes": ((10.0,) + (0.0,) * 11, (_D,) * 8 + (1, 1, 1, 1)),
-    "lanes_speed_limit": ((0.0,), (_D,)),
-}
-STATE_MEAN = (10.0, 0.0, 0.0, 0.0)
-STATE_STD = (_D, _D, 1.0, 1.0)
 
 
 def state_normalize(x: torch.Tensor) -> torch.Tensor:
@@ -844,12 +832,6 @@ class ReferenceTrainer:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def _normalize(x: np.ndarray, mean, std) -> np.ndarray:
-    """The reference ObservationNormalizer on one key: (v - mean) / std, all-zero rows stay zero."""
-    padding = np.all(x == 0, axis=-1, keepdims=True)
-    return np.where(padding, 0.0, (x - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)).astype(np.float32)
-
-
 def dense_inputs(config: ReferenceConfig, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
     """Normalised inputs with every agent, static, lane and route slot valid, plus raw GT futures.
 
@@ -870,7 +852,7 @@ def dense_inputs(config: ReferenceConfig, batch: int, seed: int = 0) -> dict[str
     }
     raw = {k: rng.uniform(0.5, 20.0, (batch,) + s).astype(np.float32) for k, s in shapes.items()}
     raw["ego_current_state"][:, :4] = (0.0, 0.0, 1.0, 0.0)
-    scene = {k: _normalize(v, *OBSERVATION_STATS[k]) if k in OBSERVATION_STATS else v for k, v in raw.items()}
+    scene = normalize_observation(raw)  # the futures are not observation keys and stay raw
     scene["lanes_has_speed_limit"] = np.ones((batch, c.lane_num, 1), bool)
     return {k: torch.from_numpy(v) for k, v in scene.items()}
 
