@@ -36,9 +36,14 @@ from torch import nn
 from mdiff_jax.data.normalization import STATE_MEAN, STATE_STD, normalize_observation
 from mdiff_jax.timing import time_in_turn
 
-_WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train"], "what to time")
-_REPEATS = flags.DEFINE_integer("repeats", None, "timed calls, the median is reported (plan: 30, train: 10)")
-_BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32)")
+
+def define_flags() -> None:
+    """The program's flags. Defined only when the module runs as a program, so that its functions can be imported
+    beside ``experiments.benchmark``, whose flags have the same names."""
+    flags.DEFINE_enum("what", "plan", ["plan", "train"], "what to time")
+    flags.DEFINE_integer("repeats", None, "timed calls, the median is reported (plan: 30, train: 10)")
+    flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32)")
+
 
 @dataclasses.dataclass(frozen=True)
 class ReferenceConfig:
@@ -930,12 +935,14 @@ def time_plan(hidden_dim: int = 192, encoder_depth: int = 3, decoder_depth: int 
 
 def main(argv):
     del argv
-    if _WHAT.value == "plan":
-        result = time_plan(batch=_BATCH.value or 1, repeats=_REPEATS.value or 30)
+    what, repeats, batch = flags.FLAGS.what, flags.FLAGS.repeats, flags.FLAGS.batch
+    if what == "plan":
+        result = time_plan(batch=batch or 1, repeats=repeats or 30)
     else:
-        result = time_train_step(batch=_BATCH.value or 32, repeats=_REPEATS.value or 10)
+        result = time_train_step(batch=batch or 32, repeats=repeats or 10)
     print(json.dumps(result))
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

@@ -12,6 +12,7 @@ torch = pytest.importorskip("torch", reason="the PyTorch baseline needs torch (n
 
 from conftest import requires_shared  # noqa: E402
 from experiments import torch_reference as tr  # noqa: E402
+from experiments import benchmark  # noqa: E402,F401  (one process with both: their flags must not collide)
 
 # One thread: these tests check numbers, not speed, and on a busy 2-core machine two spin-waiting OpenMP threads
 # made a tiny training step 20x slower. The fixture was recorded with one thread too.
