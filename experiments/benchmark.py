@@ -33,7 +33,7 @@ from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
 from mdiff_jax.model import network
 from mdiff_jax.planner import Planner, encode_and_condition
-from mdiff_jax.timing import time_in_turn
+from mdiff_jax.timing import interleaved_median_ms
 from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
@@ -61,16 +61,6 @@ def dense_scene(config, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
 def median_ms(fn, repeats: int) -> float:
     """Median wall time of ``fn()`` (which must block until its result is ready), after one warm-up call."""
     return interleaved_median_ms({"fn": lambda _: fn()}, repeats)["fn"]
-
-
-def interleaved_median_ms(functions: dict, repeats: int) -> dict:
-    """name -> median wall time (ms) of ``fn(i)`` over calls i = 0 .. repeats - 1, after one warm-up call each.
-
-    The functions take turns call by call (``timing.time_in_turn``), so a phase of a busy machine slows all of them
-    alike and their ratios (``plan_all_heads_ms / plan_ms``) stay comparable. Each ``fn`` must block until its
-    result is ready.
-    """
-    return {name: 1000.0 * float(np.median(t)) for name, t in time_in_turn(functions, repeats).items()}
 
 
 def benchmark_plan(config, repeats: int, batch: int = 1) -> dict:

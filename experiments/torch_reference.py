@@ -34,7 +34,7 @@ from absl import app, flags
 from torch import nn
 
 from mdiff_jax.data.normalization import STATE_MEAN, STATE_STD, normalize_observation
-from mdiff_jax.timing import time_in_turn
+from mdiff_jax.timing import interleaved_median_ms
 
 
 def define_flags() -> None:
@@ -840,8 +840,9 @@ class ReferenceTrainer:
 def dense_inputs(config: ReferenceConfig, batch: int, seed: int = 0) -> dict[str, torch.Tensor]:
     """Normalised inputs with every agent, static, lane and route slot valid, plus raw GT futures.
 
-    The raw draw is ``experiments.benchmark.dense_scene``'s (uniform 0.5..20, every speed limit known, ego at
-    (0, 0, 1, 0)), normalised here as the reference's ObservationNormalizer does before the model sees it.
+    Drawn as ``experiments.benchmark.dense_scene`` draws (uniform 0.5..20, every speed limit known, ego at
+    (0, 0, 1, 0)), not the same numbers, then normalised as the reference's ObservationNormalizer does before the
+    model sees it.
     """
     rng = np.random.default_rng(seed)
     c = config
@@ -879,10 +880,6 @@ def _environment(config: ReferenceConfig, model: nn.Module) -> dict:
             "num_heads": config.num_heads}
 
 
-def _medians_ms(functions: dict, repeats: int) -> dict[str, float]:
-    return {name: 1000.0 * float(np.median(t)) for name, t in time_in_turn(functions, repeats).items()}
-
-
 def time_train_step(hidden_dim: int = 192, encoder_depth: int = 3, decoder_depth: int = 3, num_heads: int = 6,
                     batch: int = 32, repeats: int = 10, seed: int = 0) -> dict:
     """Median wall time of one reference training iteration (:class:`ReferenceTrainer`), dropout on, every slot
@@ -894,7 +891,8 @@ def time_train_step(hidden_dim: int = 192, encoder_depth: int = 3, decoder_depth
     trainer = ReferenceTrainer(model)
     data = dense_inputs(config, batch, seed)
     futures = (data.pop("ego_agent_future"), data.pop("neighbor_agents_future"))
-    step_ms = _medians_ms({"train_step_ms": lambda _: trainer.step(data, *futures)}, repeats)["train_step_ms"]
+    step_ms = interleaved_median_ms({"train_step_ms": lambda _: trainer.step(data, *futures)},
+                                    repeats)["train_step_ms"]
     return {"what": "train", "batch": batch, "train_step_ms": step_ms, "examples_per_sec": batch / step_ms * 1000.0,
             "dropout": True, "repeats": repeats, **_environment(config, model)}
 
@@ -903,7 +901,7 @@ def time_plan(hidden_dim: int = 192, encoder_depth: int = 3, decoder_depth: int 
               batch: int = 1, repeats: int = 30, seed: int = 0) -> dict:
     """Median wall times (ms) of a reference plan (encoder + 11 DiT calls), of the encoder alone and of one DiT call,
     in eval mode under ``torch.no_grad()``, every slot valid, the reference initialisation, timed in turn call by
-    call after one warm-up call each (``mdiff_jax.timing.time_in_turn``)."""
+    call after one warm-up call each (``mdiff_jax.timing.interleaved_median_ms``)."""
     config = ReferenceConfig(hidden_dim=hidden_dim, encoder_depth=encoder_depth, decoder_depth=decoder_depth,
                              num_heads=num_heads)
     torch.manual_seed(seed)
@@ -927,7 +925,7 @@ def time_plan(hidden_dim: int = 192, encoder_depth: int = 3, decoder_depth: int 
     def denoiser(_):
         dit(x_t, t, encoding, data["route_lanes"], neighbor_mask)
 
-    medians = _medians_ms({"plan_ms": lambda _: plan(model, data), "encoder_ms": encoder,
+    medians = interleaved_median_ms({"plan_ms": lambda _: plan(model, data), "encoder_ms": encoder,
                            "denoiser_ms": denoiser}, repeats)
     return {"what": "plan", "batch": batch, **medians, "num_solver_steps": 10, "network_evaluations": 11,
             "repeats": repeats, **_environment(config, model)}

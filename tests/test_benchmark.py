@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from experiments import benchmark
+from mdiff_jax.timing import interleaved_median_ms
 from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -16,8 +17,8 @@ from tests.configs.micro import get_config  # noqa: E402
 
 def test_interleaved_median_ms_takes_turns_call_by_call():
     calls = []
-    medians = benchmark.interleaved_median_ms({"a": lambda i: calls.append(("a", i)),
-                                               "b": lambda i: calls.append(("b", i))}, repeats=3)
+    medians = interleaved_median_ms({"a": lambda i: calls.append(("a", i)),
+                                     "b": lambda i: calls.append(("b", i))}, repeats=3)
     assert calls == [("a", 0), ("b", 0), ("a", 0), ("b", 0), ("a", 1), ("b", 1), ("a", 2), ("b", 2)]
     assert set(medians) == {"a", "b"} and all(m >= 0 for m in medians.values())
 

@@ -364,8 +364,8 @@ def hashed_dropout(x: jax.Array, seed: jax.Array, keep_prob: float) -> jax.Array
 
     The map is linear and diagonal in x, so its backward pass is the same map applied to the cotangent. The custom
     VJP keeps only the two seed words between the passes and hashes the mask again in the backward pass, fused into
-    the cotangent's consumer, where autodiff keeps the whole boolean mask: writing and re-reading those masks was
-    ~200 ms of the paper-size train step's ~3.7 s (in-process A/B, session 15). Values and gradients are
+    the cotangent's consumer, where autodiff keeps the whole boolean mask: writing and re-reading those masks took
+    the paper-size train step from 3,736 to 4,005 ms (in-process A/B, session 15). Values and gradients are
     autodiff's bit for bit.
     """
     keep = _keep_mask(seed, keep_prob, x.shape)
