@@ -15,6 +15,7 @@ from mdiff_jax.data import io
 from mdiff_jax.data.loader import SceneDataset
 from mdiff_jax.eval import open_loop
 from mdiff_jax.model import network
+from mdiff_jax.rl import rewards
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.configs.micro import get_config  # noqa: E402
@@ -55,6 +56,23 @@ def test_start_offset_is_the_junction_that_dominates_the_jerk(small_cfg):
     # A first step of 1.044 m instead of 1 m: accelerations +4.4 and -4.4 m/s^2, jerks -88 and +44 m/s^3.
     assert float(offset["jerk"]) > 100 * max(float(smooth["jerk"]), 1e-3)
     assert float(offset["acceleration"]) > 0.05 > float(smooth["acceleration"])
+    # The plan's own jerk does not see the junction: the shifted plan is as smooth as the aligned one.
+    assert float(offset["plan_jerk"]) < 1e-2 and float(smooth["plan_jerk"]) < 1e-2
+
+
+def test_plan_jerk_sees_a_wiggle_inside_the_plan_and_only_it(small_cfg):
+    scene = {k: jnp.asarray(v) for k, v in random_scene(np.random.default_rng(0), small_cfg).items()}
+    scene["ego_current_state"] = jnp.asarray([0, 0, 1, 0, 10.0, 0, 0, 0, 0, 0], jnp.float32)
+    plan = _straight(10.0, small_cfg.future_len)
+    k = 3  # the first waypoint whose jerks are all past the junction (small_cfg plans few steps)
+    wiggled = plan.at[k, 0].add(0.01)  # waypoint p_{k+1} 1 cm ahead
+    stats = open_loop.trajectory_statistics(wiggled, plan, scene)
+    jerks = np.asarray(rewards.kinematics(wiggled, scene, rewards.RewardSettings())["jerk"])
+    # p_{k+1} enters jerk[k-1 .. k+2], all past the junction values, as (1, -3, 3, -1) x 0.01 m / dt^3.
+    np.testing.assert_allclose(jerks[k - 1:k + 3], [10.0, -30.0, 30.0, -10.0], atol=0.1)
+    own = len(jerks) - open_loop.JUNCTION_JERKS
+    np.testing.assert_allclose(float(stats["plan_jerk"]) * own, 80.0, atol=1.0)
+    np.testing.assert_allclose(float(stats["jerk"]) * len(jerks), 80.0, atol=1.0)
 
 
 def test_evaluate_open_loop_reports_every_head_and_the_expert(tmp_path):

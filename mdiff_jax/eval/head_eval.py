@@ -33,7 +33,8 @@ from mdiff_jax.rl import grpo, rewards
 
 # Columns of a head's row (plus ``reward/<term>`` for each weighted term and, optionally, ``reward_sde``).
 STYLE_COLUMNS = ("reward", "velocity", "acceleration", "jerk", "following_distance", "following_distance_valid",
-                 "collision_rate", "offroad_rate", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde")
+                 "collision_rate", "offroad_rate", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde",
+                 "start_offset", "plan_jerk")
 
 
 @by_config("train", "eval", "strategy")

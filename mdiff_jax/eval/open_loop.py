@@ -76,9 +76,14 @@ def paired_ade_summary(model_ade: np.ndarray, cv_ade: np.ndarray) -> dict[str, f
 # its velocity. The finite-difference acceleration and jerk start from the current state, so an offset of d metres
 # along the heading puts d / dt^2 into the first acceleration and d / dt^3 into the first jerks (a sideways one
 # much less: it barely changes the first step's length). It shows how much of those columns is the junction
-# between the current state and the plan rather than the plan's own motion.
+# between the current state and the plan rather than the plan's own motion. ``plan_jerk`` (m/s^3, not in the paper)
+# is the jerk column without that junction: the mean |jerk| over the values that read only planned waypoints.
 TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde",
-                  "collision_rate", "offroad_rate", "start_offset")
+                  "collision_rate", "offroad_rate", "start_offset", "plan_jerk")
+# jerk[k] (k >= 1) reads the positions p_{k-1} .. p_{k+2}, where p_0 is the current position and p_1 the first
+# waypoint; jerk[0] reads the current velocity and p_0 .. p_2. So jerk[0] and jerk[1] are the junction, and jerk[2:]
+# reads planned waypoints only.
+JUNCTION_JERKS = 2
 
 
 def expert_trajectory(scene) -> jax.Array:
@@ -94,7 +99,8 @@ def trajectory_statistics(trajectory: jax.Array, expert: jax.Array, scene,
     Motion terms are per-trajectory means of the finite-difference speed, |acceleration| and |jerk| from the
     current state (the reward module's kinematics, so rewards and tables measure the same thing); the speed shares
     count waypoints; collision and off-road are 0/1 per trajectory (any step); ``start_offset`` is the distance of
-    the first waypoint from ``(x, y) + (vx, vy) * dt`` of ``ego_current_state``.
+    the first waypoint from ``(x, y) + (vx, vy) * dt`` of ``ego_current_state``; ``plan_jerk`` is the jerk mean
+    without the :data:`JUNCTION_JERKS` values that read the current state.
     """
     kin = rewards.kinematics(trajectory, scene, settings)
     ego = jnp.asarray(scene["ego_current_state"], trajectory.dtype)
@@ -112,6 +118,7 @@ def trajectory_statistics(trajectory: jax.Array, expert: jax.Array, scene,
         "collision_rate": 100.0 * rewards.collision(trajectory, scene, settings).value,
         "offroad_rate": 100.0 * (rewards.off_road(trajectory, scene, settings).value > 0),
         "start_offset": jnp.linalg.norm(trajectory[0, :2] - (ego[:2] + settings.dt * ego[4:6])),
+        "plan_jerk": jnp.mean(jnp.abs(kin["jerk"][JUNCTION_JERKS:])),
     }
 
 

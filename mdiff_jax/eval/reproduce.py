@@ -25,8 +25,8 @@ from mdiff_jax.eval.closed_loop_eval import BASELINES, COLUMNS as TABLE2_COLUMNS
 
 TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct")
 # Beside the paper's columns: the plan's start offset (``open_loop.TABLE1_COLUMNS``), the junction behind most of
-# a tiny model's acceleration and jerk.
-TABLE1_DIAGNOSTICS = ("start_offset",)
+# a tiny model's acceleration and jerk, and the jerk without that junction.
+TABLE1_DIAGNOSTICS = ("start_offset", "plan_jerk")
 TABLE1_ROW_COLUMNS = TABLE1_COLUMNS + TABLE1_DIAGNOSTICS  # a results.json Table 1 row
 MODES = ("nonreactive", "reactive")
 DESIGNS = ("explicit", "implicit")
@@ -148,8 +148,13 @@ def orderings(results: dict) -> list[dict]:
     if "comfortable" in t1 and len(t1) > 1:
         jerk = {h: row["jerk"] for h, row in t1.items()}
         lowest = min(jerk, key=jerk.get)
+        detail = ", ".join(f"{h} {x:.3f}" for h, x in jerk.items()) + f" m/s^3 (lowest: {lowest})"
+        if all("plan_jerk" in row for row in t1.values()):
+            plan_jerk = {h: row["plan_jerk"] for h, row in t1.items()}
+            detail += "; without the junction (plan_jerk): " + ", ".join(
+                f"{h} {x:.3f}" for h, x in plan_jerk.items()) + f" (lowest: {min(plan_jerk, key=plan_jerk.get)})"
         out.append({"claim": "Table 1: comfortable has the lowest jerk", "holds": lowest == "comfortable",
-                    "detail": ", ".join(f"{h} {x:.3f}" for h, x in jerk.items()) + f" m/s^3 (lowest: {lowest})"})
+                    "detail": detail})
     t3 = results.get("table3", {})
     if all(d in t3 and len(t3[d]) > 1 for d in DESIGNS):
         shifts = {d: table3_shift(t3[d]) for d in DESIGNS}
