@@ -19,9 +19,10 @@ import ml_collections
 import numpy as np
 import pytest
 
+from mdiff_jax.data.loader import SceneDataset
 from mdiff_jax.model import network
 from mdiff_jax.training import checkpoint, run_dir
-from mdiff_jax.training.grpo_run import run_grpo
+from mdiff_jax.training.grpo_run import run_grpo, split_validation
 from mdiff_jax.training.pretrain import prepare_data
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,6 +38,7 @@ OVERRIDES = {
     "train.batch_size": 2, "train.num_steps": 3, "train.log_every": 1, "train.checkpoint_every": 1,
     "train.keep_checkpoints": 10, "train.async_checkpoints": False,
     "eval.num_scenes": 4, "eval.batch_size": 4, "eval.sde_samples": 0,  # the command-line test covers it
+    "selection.every": 0,  # grpo_tiny selects; test_the_selected_head_* covers it
 }
 
 
@@ -195,6 +197,63 @@ def test_refusals_name_the_problem(runs, tmp_path):
 
     with pytest.raises(ValueError, match="strategy"):  # the workdir's run trained other heads
         run_grpo(_grpo_config("comfortable"), runs["heads"], runs["grpo"])
+
+
+def _selecting_config() -> ml_collections.ConfigDict:
+    c = _grpo_config("conservative")
+    c.selection.every, c.selection.validation_scenes = 1, 2  # 6 of the 8 scenes train, 2 validate
+    return c
+
+
+def test_split_validation_keeps_the_last_scenes_apart(runs):
+    train = SceneDataset(runs["pre"] / "data" / "train", micro_config().data)
+    kept, validation = split_validation(train, 2)
+    assert kept.files == train.files[:-2] and validation.files == train.files[-2:]
+    with pytest.raises(ValueError, match="selection.validation_scenes = 8 must leave training scenes: the run has 8"):
+        split_validation(train, 8)
+
+
+def test_the_selected_head_is_the_best_scored_and_resumes_exactly(runs, tmp_path):
+    work = tmp_path / "sel"
+    summary = run_grpo(_selecting_config(), runs["heads"], work)
+    result = summary["strategies"]["conservative"]
+    scores = result["validation_rewards"]
+    assert sorted(scores, key=int) == ["0", "1", "2", "3"] and all(np.isfinite(v) for v in scores.values())
+    best = max(scores.values())
+    assert result["selected_step"] == min(int(k) for k, v in scores.items() if v == best)
+    # The run's EMA head is the EMA head of the selected step (step 0: the transferred head); the trained tree keeps
+    # the last step's head.
+    _, final = run_dir.load_params(work)
+    if result["selected_step"] == 0:
+        _, chosen = run_dir.load_params(runs["heads"])
+    else:
+        _, chosen = run_dir.load_params(work, step=result["selected_step"])
+    heads = lambda tree: tree["decoder"]["heads"]["conservative"]  # noqa: E731
+    assert checkpoint.tree_sha256(heads(final)) == checkpoint.tree_sha256(heads(chosen))
+
+    # Killed after step 2's checkpoint: the resumed run scores and selects as the uninterrupted one.
+    resumed = tmp_path / "resumed"
+    shutil.copytree(work, resumed)
+    shutil.rmtree(resumed / "checkpoints" / "3")
+    (resumed / "results" / "conservative.json").unlink()
+    (resumed / "summary.json").unlink()
+    again = run_grpo(_selecting_config(), runs["heads"], resumed)
+    assert again["resumed_from_step"] == 2 and again["params_sha256"] == summary["params_sha256"]
+    assert again["strategies"]["conservative"]["validation_rewards"] == scores
+
+    # A finished selecting run cannot be extended (its EMA head is the selected one), nor resumed without selection.
+    longer = _selecting_config()
+    longer.train.num_steps = 4
+    with pytest.raises(ValueError, match="'conservative' finished at 3 steps with its EMA head selected"):
+        run_grpo(longer, runs["heads"], work)
+    plain = _selecting_config()
+    plain.selection.every = 0
+    with pytest.raises(ValueError, match="different selection config"):
+        run_grpo(plain, runs["heads"], work)
+    uneven = _selecting_config()
+    uneven.selection.every = 2
+    with pytest.raises(ValueError, match="train.num_steps = 3 must be a multiple of selection.every = 2"):
+        run_grpo(uneven, runs["heads"], tmp_path / "uneven")
 
 
 def _python(*args: str) -> subprocess.CompletedProcess:

@@ -66,4 +66,7 @@ def grpo_experiment_config() -> ml_collections.ConfigDict:
     c.eval.batch_size = 16
     c.eval.seed = 0  # planner noise (the same for before and after)
     c.eval.sde_samples = 4  # stochastic rollouts per scene for reward_sde_before / _after (0: skip)
+    c.selection = ml_collections.ConfigDict()
+    c.selection.every = 0  # > 0: score the EMA head on validation scenes every this many steps; keep the best
+    c.selection.validation_scenes = 64  # the last training scenes, left out of GRPO's batches while selecting
     return c

@@ -45,4 +45,9 @@ def get_config():
     e.num_scenes = 100  # every held-out scene of tiny; one scene is 1 point of the collision / off-road rates
     e.batch_size = 16
     e.sde_samples = 4
+    # The step count that helps a head differs between pre-trainings: comfortable's reward can peak at 40-100 steps
+    # and fall below its start by 160 (BUILD_NOTES "Session 16"). So the head that is kept is the EMA head with the
+    # best own reward on 64 validation scenes (left out of training), scored every 20 steps and before the first.
+    c.selection.every = 20
+    c.selection.validation_scenes = 64
     return c

@@ -27,6 +27,16 @@ blocks), ``init.json``, ``checkpoints/<global step>/state``, ``metrics.jsonl`` (
 progress, its step and PRNG key); ``opt_state`` holds one head optimizer state per strategy of the run, so the
 saved structure does not depend on which strategy is in progress.
 
+Head selection (a ``selection`` block with ``every`` > 0; ``grpo_tiny`` has one): the last
+``selection.validation_scenes`` training scenes are left out of GRPO's batches and serve as a validation set. Before
+the first step and after every ``selection.every`` steps, the EMA head plans them (the deterministic planner, ``eval.seed``'s noise) and is scored by
+the strategy's own reward. At the strategy's last step its EMA head is replaced by the best one scored (the earliest
+of equal ones), which is then the head the run reports, saves and evaluates; ``results/<strategy>.json`` gives the
+``selected_step`` and the ``validation_rewards``. The candidate and its score are part of the checkpoint, so a
+resumed run selects as an uninterrupted one. A finished strategy's EMA head is the selected one, so such a run
+cannot be extended (Table 3 and the trade-off sweep, which extend runs epoch by epoch, select nothing). The trained
+(non-EMA) tree keeps the last step's head.
+
 Resume: a workdir with checkpoints continues from the latest readable one; a strategy with its results file whose
 training the checkpoint covers is not rerun; the strategy in progress continues from its step, data position, old
 head and optimizer state, bit for bit as an uninterrupted run. A larger ``train.num_steps`` extends the checkpoint's
@@ -48,10 +58,10 @@ import ml_collections
 import numpy as np
 
 from mdiff_jax.config_cache import by_config
-from mdiff_jax.data.loader import BatchIterator, DataPosition, steps_per_epoch
+from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, steps_per_epoch
 from mdiff_jax.eval.head_eval import evaluate_head
 from mdiff_jax.model import network
-from mdiff_jax.rl import grpo, rewards
+from mdiff_jax.rl import grpo, masking, rewards
 from mdiff_jax.rl.config import validate_grpo_config
 from mdiff_jax.training import checkpoint as ckpt
 from mdiff_jax.training import run_dir
@@ -65,7 +75,7 @@ INIT_FROM = ("ema_params", "params")
 # every other data field is the layout, which must match.
 DATA_SOURCE_FIELDS = ("dir", "eval_dir", "skip_bad", "prefetch", "num_workers")
 # What a resumed run must share with the run that created the workdir.
-RUN_KEYS = ("model", "data", "diffusion", "grpo", "strategy", "init", "init_from", "seed")
+RUN_KEYS = ("model", "data", "diffusion", "grpo", "strategy", "init", "init_from", "seed", "selection")
 RESULTS_DIR = "results"
 
 
@@ -135,6 +145,8 @@ def make_run_config(config, init_workdir) -> ml_collections.ConfigDict:
     out.strategy = str(config.strategy)
     for block in ("grpo", "train", "eval"):
         out[block] = ml_collections.ConfigDict(config[block].to_dict())
+    if "selection" in config and int(config.selection.every) > 0:  # absent = no selection (and old run configs)
+        out.selection = ml_collections.ConfigDict(config.selection.to_dict())
     _validate(out)
     return out
 
@@ -153,6 +165,69 @@ def _validate(config) -> None:
         raise ValueError(f"grpo.steps_per_epoch must be >= 0, got {config.grpo.steps_per_epoch}")
     if int(config.eval.num_scenes) < 1:
         raise ValueError(f"eval.num_scenes must be >= 1, got {config.eval.num_scenes}")
+    if "selection" in config:
+        if int(config.selection.validation_scenes) < 1:
+            raise ValueError(f"selection.validation_scenes must be >= 1, got {config.selection.validation_scenes}")
+        if int(t.num_steps) % int(config.selection.every):
+            raise ValueError(f"train.num_steps = {t.num_steps} must be a multiple of selection.every = "
+                             f"{config.selection.every} (the last step is a selection point)")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Head selection on the validation scenes
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def split_validation(train_set: SceneDataset, count: int) -> tuple[SceneDataset, SceneDataset]:
+    """(GRPO's training scenes, the validation scenes): the last ``count`` files of ``train_set`` validate."""
+    if not 0 < count < len(train_set):
+        raise ValueError(f"selection.validation_scenes = {count} must leave training scenes: the run has "
+                         f"{len(train_set)}")
+
+    def subset(files):
+        return SceneDataset(files, train_set.data_config, train_set.skip_bad, train_set.keys, train_set.extra_prefixes)
+
+    return subset(train_set.files[:-count]), subset(train_set.files[-count:])
+
+
+def _fresh_selection(config, head) -> dict:
+    """No candidate scored yet: a score slot per selection point (steps 0, every, 2 every, ...), none filled.
+
+    Unfilled slots are 0 with ``scored`` False (a checkpoint holds only finite values)."""
+    points = int(config.train.num_steps) // int(config.selection.every) + 1
+    return {"rewards": np.zeros((points,), np.float32), "scored": np.zeros((points,), bool), "step": _int(0),
+            "head": jax.tree.map(np.asarray, head)}
+
+
+def _score_candidate(config, selection: dict, core: dict, strategy: str, validation: SceneDataset, done: int) -> dict:
+    """``selection`` after scoring the EMA head at strategy step ``done``: the best score is kept, the earliest of
+    equal ones. A non-finite score (a diverged head) is logged and never selected."""
+    e = config.eval
+    reward = float(evaluate_head(config, core["ema_params"], strategy, validation, batch_size=int(e.batch_size),
+                                 seed=int(e.seed))["reward"])
+    every = int(config.selection.every)
+    if not np.isfinite(reward):
+        logging.warning("%s step %d: validation reward %s, not a candidate", strategy, done, reward)
+        return selection
+    scores, scored = np.array(selection["rewards"], copy=True), np.array(selection["scored"], copy=True)
+    scores[done // every], scored[done // every] = reward, True
+    chosen = int(selection["step"]) // every
+    better = not selection["scored"][chosen] or reward > scores[chosen]
+    logging.info("%s step %d: validation reward %.4g on %d scenes%s", strategy, done, reward, len(validation),
+                 " (the best so far)" if better else "")
+    if not better:
+        return dict(selection, rewards=scores, scored=scored)
+    return {"rewards": scores, "scored": scored, "step": _int(done),
+            "head": to_host(masking.get_head(core["ema_params"], strategy))}
+
+
+def selection_record(config, selection: dict) -> dict:
+    """The result file's view of a strategy's selection: the selected step and every score, by step."""
+    every = int(config.selection.every)
+    return {"selected_step": int(selection["step"]),
+            "validation_rewards": {str(i * every): float(r)
+                                   for i, (r, scored) in enumerate(zip(selection["rewards"], selection["scored"]))
+                                   if scored}}
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -179,6 +254,7 @@ def _fresh_checkpoint(config, params, strategies) -> dict:
         "rng": key(jax.random.key(int(config.seed))),
         "data_position": {"epoch": _int(0), "index": _int(0)},
         "grpo": {"strategy": _int(-1), "step": _int(0), "rng": key(jax.random.key(int(config.seed)))},
+        **({"selection": _fresh_selection(config, head)} if "selection" in config else {}),
     }
 
 
@@ -292,15 +368,21 @@ _grpo_step = by_config("train", "eval", "strategy")(grpo.make_grpo_step)
 
 
 def _train_strategy(config, strategy: str, index: int, core: dict, saved: dict, global_step: int,
-                    position: DataPosition, train_set, checkpointer, metrics_log: MetricsLog, progress: Progress,
-                    epoch_steps: int):
-    """Runs ``strategy`` from ``core['step']`` to ``train.num_steps``; returns (core, saved, global step)."""
+                    position: DataPosition, train_set, validation, checkpointer, metrics_log: MetricsLog,
+                    progress: Progress, epoch_steps: int):
+    """Runs ``strategy`` from ``core['step']`` to ``train.num_steps``; returns (core, saved, global step).
+
+    With a ``selection`` block, ``validation`` holds its scenes and ``saved['selection']`` the candidate so far."""
     t = config.train
     batch_size, num_steps = int(t.batch_size), int(t.num_steps)
     step_fn = _grpo_step(config, strategy)
     start = int(core["step"])
     if start >= num_steps:
         return core, saved, global_step
+    every = int(config.selection.every) if "selection" in config else 0
+    if every and start == 0:
+        fresh = _fresh_selection(config, masking.get_head(core["ema_params"], strategy))
+        saved = dict(saved, selection=_score_candidate(config, fresh, core, strategy, validation, 0))
     t_window, examples_window = time.perf_counter(), 0
     with BatchIterator(train_set, batch_size, seed=int(config.seed), start=position, prefetch=config.data.prefetch,
                        num_workers=config.data.num_workers) as batches:
@@ -323,6 +405,15 @@ def _train_strategy(config, strategy: str, index: int, core: dict, saved: dict, 
                     global_step, reward=metrics["reward_mean"], adv_abs=metrics["adv_abs_mean"],
                     clip=metrics["clip_fraction"], kl_old=metrics["kl_old"],
                     degenerate=metrics["degenerate_fraction"]))
+            if every and (done % every == 0 or done == num_steps):
+                if done % every == 0:
+                    saved = dict(saved, selection=_score_candidate(config, saved["selection"], core, strategy,
+                                                                   validation, done))
+                if done == num_steps:  # the strategy's result is the selected EMA head
+                    core = dict(core, ema_params=masking.replace_head(
+                        core["ema_params"], strategy, _copy_to_device(saved["selection"]["head"])))
+                    logging.info("%s: the EMA head of step %d is selected", strategy,
+                                 int(saved["selection"]["step"]))
             if done % int(t.checkpoint_every) == 0 or done == num_steps:
                 saved = _to_checkpoint(saved, core, index, strategy, global_step, position)
                 checkpointer.save(global_step, saved)
@@ -347,7 +438,10 @@ def run_grpo(config, init_workdir, workdir) -> dict:
     run_dir.write_init_record(workdir, init_workdir, init_step=int(init_step), init_from=config.init_from)
     data_config = ml_collections.ConfigDict({"seed": config.data_seed, "data": config.data.to_dict()})
     run_data = prepare_data(data_config, workdir, search=run_dir.init_chain(init_workdir))
-    epoch_steps = policy_epoch_steps(config, len(run_data.train))
+    train_set, validation = run_data.train, None
+    if "selection" in config:
+        train_set, validation = split_validation(run_data.train, int(config.selection.validation_scenes))
+    epoch_steps = policy_epoch_steps(config, len(train_set))
 
     t = config.train
     checkpointer = ckpt.Checkpointer(workdir, int(t.keep_checkpoints), bool(t.async_checkpoints))
@@ -364,6 +458,12 @@ def run_grpo(config, init_workdir, workdir) -> dict:
         start_step = 0
         metrics_log.truncate_after(0)  # lines of a run killed before its first checkpoint
     current = int(saved["grpo"]["strategy"])
+    if "selection" in config and restored is not None and 0 <= current < len(strategies):
+        name = strategies[current]
+        if _result_path(workdir, name).exists() and int(saved["grpo"]["step"]) < int(t.num_steps):
+            raise ValueError(f"{workdir}: strategy {name!r} finished at {int(saved['grpo']['step'])} steps with its "
+                             f"EMA head selected; train.num_steps={int(t.num_steps)} cannot extend it: use a new "
+                             "--workdir")
     results = _finished(workdir, strategies, restored[0] if restored else None, int(t.num_steps))
     remaining = sum(int(t.num_steps) - (int(saved["grpo"]["step"]) if i == current else 0)
                     for i, s in enumerate(strategies) if s not in results)
@@ -385,7 +485,7 @@ def run_grpo(config, init_workdir, workdir) -> dict:
             core = None
         if core is not None:
             core, saved, global_step = _train_strategy(config, strategy, index, core, saved, global_step, position,
-                                                       run_data.train, checkpointer, metrics_log, progress,
+                                                       train_set, validation, checkpointer, metrics_log, progress,
                                                        epoch_steps)
             if int(saved["grpo"]["strategy"]) != index:  # nothing left to train: record that the strategy is done
                 saved = _to_checkpoint(saved, core, index, strategy, global_step, position)
@@ -393,6 +493,8 @@ def run_grpo(config, init_workdir, workdir) -> dict:
         checkpointer.wait()
         result = _evaluate(config, init_params, saved["ema_params"], strategy, run_data.eval, metrics_log)
         result["steps"] = int(saved["grpo"]["step"]) if int(saved["grpo"]["strategy"]) == index else int(t.num_steps)
+        if "selection" in config and int(saved["grpo"]["strategy"]) == index:
+            result.update(selection_record(config, saved["selection"]))
         result["wall_s"] = time.perf_counter() - t_strategy
         (workdir / RESULTS_DIR).mkdir(exist_ok=True)
         write_json_atomic(_result_path(workdir, strategy), result)

@@ -277,6 +277,8 @@ class Reproduction:
         if overrides:
             apply_overrides(c, overrides, where, str(self.config.grpo_config))
         c.eval.num_scenes, c.eval.sde_samples = int(num_scenes), 0
+        if "selection" in c:  # these points are the heads at their step counts (and their runs are extended)
+            c.selection.every = 0
         return c
 
     def closed_loop(self, config, params, num_scenarios: int, reactive: bool, strategies=None, baselines=True):
