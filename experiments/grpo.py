@@ -6,7 +6,9 @@ r"""GRPO post-training of strategy heads (paper §3.4, Algorithm 2).
 ``--init`` is a run directory with the strategy heads (``experiments.transfer_heads``); its model, data layout
 and diffusion settings are used. ``--config.strategy`` is a head, comma-separated heads or ``all`` (every head but
 base), trained one after another into one workdir. A workdir with checkpoints is resumed (finished strategies are
-not rerun). Writes ``config.json``, ``metrics.jsonl``, ``results/<strategy>.json``, ``summary.json`` and
+not rerun). With ``--config.selection.every=N`` (``grpo_tiny``: 20) each strategy keeps the EMA head whose own
+reward on ``selection.validation_scenes`` held-back training scenes was the best, scored every N steps
+(``--config.selection.every=0``: the last head). Writes ``config.json``, ``metrics.jsonl``, ``results/<strategy>.json``, ``summary.json`` and
 ``checkpoints/`` (loadable by ``experiments.evaluate --workdir``).
 """
 

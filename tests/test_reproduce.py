@@ -30,7 +30,8 @@ MICRO = {
     "grpo": {"grpo": {"group_size": 4, "mc_samples": 2, "steps_per_epoch": 1},
              "train": {"batch_size": 2, "num_steps": 1, "log_every": 1, "checkpoint_every": 1,
                        "async_checkpoints": False},
-             "eval": {"num_scenes": 2, "batch_size": 2, "sde_samples": 0}},
+             "eval": {"num_scenes": 2, "batch_size": 2, "sde_samples": 0},
+             "selection": {"every": 1, "validation_scenes": 2}},  # 6 of the 8 scenes train
     "table1": {"num_scenes": 4, "batch_size": 4},
     "table2": {"num_scenarios": 2, "num_steps": 12, "plan_interval": 5, "batch_size": 2,
                "modes": ("nonreactive", "reactive")},
