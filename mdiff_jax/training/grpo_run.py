@@ -29,10 +29,10 @@ saved structure does not depend on which strategy is in progress.
 
 Head selection (a ``selection`` block with ``every`` > 0; ``grpo_tiny`` has one): the last
 ``selection.validation_scenes`` training scenes are left out of GRPO's batches and serve as a validation set. Before
-the first step and after every ``selection.every`` steps, the EMA head plans them (the deterministic planner, ``eval.seed``'s noise) and is scored by
-the strategy's own reward. At the strategy's last step its EMA head is replaced by the best one scored (the earliest
-of equal ones), which is then the head the run reports, saves and evaluates; ``results/<strategy>.json`` gives the
-``selected_step`` and the ``validation_rewards``. The candidate and its score are part of the checkpoint, so a
+the first step and after every ``selection.every`` steps, the EMA head plans them (the deterministic planner,
+``eval.seed``'s noise) and is scored by the strategy's own reward. At the strategy's last step its EMA head is
+replaced by the best one scored (the earliest of equal ones), which is then the head the run reports, saves and
+evaluates; ``results/<strategy>.json`` gives the ``selected_step`` and the ``validation_rewards``. The candidate and its score are part of the checkpoint, so a
 resumed run selects as an uninterrupted one. A finished strategy's EMA head is the selected one, so such a run
 cannot be extended (Table 3 and the trade-off sweep, which extend runs epoch by epoch, select nothing). The trained
 (non-EMA) tree keeps the last step's head.
@@ -405,10 +405,9 @@ def _train_strategy(config, strategy: str, index: int, core: dict, saved: dict, 
                     global_step, reward=metrics["reward_mean"], adv_abs=metrics["adv_abs_mean"],
                     clip=metrics["clip_fraction"], kl_old=metrics["kl_old"],
                     degenerate=metrics["degenerate_fraction"]))
-            if every and (done % every == 0 or done == num_steps):
-                if done % every == 0:
-                    saved = dict(saved, selection=_score_candidate(config, saved["selection"], core, strategy,
-                                                                   validation, done))
+            if every and done % every == 0:  # num_steps is a multiple of every (validated)
+                saved = dict(saved, selection=_score_candidate(config, saved["selection"], core, strategy,
+                                                               validation, done))
                 if done == num_steps:  # the strategy's result is the selected EMA head
                     core = dict(core, ema_params=masking.replace_head(
                         core["ema_params"], strategy, _copy_to_device(saved["selection"]["head"])))
