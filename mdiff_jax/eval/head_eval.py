@@ -26,15 +26,13 @@ import numpy as np
 
 from mdiff_jax.config_cache import by_config
 from mdiff_jax.data.loader import SceneDataset, read_batch
-from mdiff_jax.eval.open_loop import expert_trajectory, trajectory_statistics
+from mdiff_jax.eval.open_loop import TABLE1_COLUMNS, expert_trajectory, trajectory_statistics
 from mdiff_jax.model import network
 from mdiff_jax.planner import plan
 from mdiff_jax.rl import grpo, rewards
 
 # Columns of a head's row (plus ``reward/<term>`` for each weighted term and, optionally, ``reward_sde``).
-STYLE_COLUMNS = ("reward", "velocity", "acceleration", "jerk", "following_distance", "following_distance_valid",
-                 "collision_rate", "offroad_rate", "low_speed_pct", "mid_speed_pct", "high_speed_pct", "ade", "fde",
-                 "start_offset", "plan_jerk")
+STYLE_COLUMNS = ("reward",) + TABLE1_COLUMNS + ("following_distance", "following_distance_valid")
 
 
 @by_config("train", "eval", "strategy")

@@ -125,6 +125,11 @@ def table3_shift(design_rows: dict) -> tuple[float, float]:
     return first["avg_speed"] - last["avg_speed"], first["score"] - last["score"]
 
 
+def _per_head(values: dict) -> str:
+    """``head value, ...`` to three decimals: the figures behind an ordering."""
+    return ", ".join(f"{h} {x:.3f}" for h, x in values.items())
+
+
 def orderings(results: dict) -> list[dict]:
     """The orderings the paper reports, evaluated on ``results`` (``table1`` and ``table3``; missing ones skipped).
 
@@ -144,15 +149,15 @@ def orderings(results: dict) -> list[dict]:
         v = {h: t1[h]["velocity"] for h in ("aggressive", "base", "conservative")}
         out.append({"claim": "Table 1: velocity aggressive > base > conservative",
                     "holds": v["aggressive"] > v["base"] > v["conservative"],
-                    "detail": ", ".join(f"{h} {x:.3f}" for h, x in v.items()) + " m/s"})
+                    "detail": f"{_per_head(v)} m/s"})
     if "comfortable" in t1 and len(t1) > 1:
         jerk = {h: row["jerk"] for h, row in t1.items()}
         lowest = min(jerk, key=jerk.get)
-        detail = ", ".join(f"{h} {x:.3f}" for h, x in jerk.items()) + f" m/s^3 (lowest: {lowest})"
+        detail = f"{_per_head(jerk)} m/s^3 (lowest: {lowest})"
         if all("plan_jerk" in row for row in t1.values()):
             plan_jerk = {h: row["plan_jerk"] for h, row in t1.items()}
-            detail += "; without the junction (plan_jerk): " + ", ".join(
-                f"{h} {x:.3f}" for h, x in plan_jerk.items()) + f" (lowest: {min(plan_jerk, key=plan_jerk.get)})"
+            detail += (f"; without the junction (plan_jerk): {_per_head(plan_jerk)} "
+                       f"(lowest: {min(plan_jerk, key=plan_jerk.get)})")
         out.append({"claim": "Table 1: comfortable has the lowest jerk", "holds": lowest == "comfortable",
                     "detail": detail})
     t3 = results.get("table3", {})
