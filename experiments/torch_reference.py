@@ -926,7 +926,7 @@ def time_plan(hidden_dim: int = 192, encoder_depth: int = 3, decoder_depth: int 
         dit(x_t, t, encoding, data["route_lanes"], neighbor_mask)
 
     medians = interleaved_median_ms({"plan_ms": lambda _: plan(model, data), "encoder_ms": encoder,
-                           "denoiser_ms": denoiser}, repeats)
+                                     "denoiser_ms": denoiser}, repeats)
     return {"what": "plan", "batch": batch, **medians, "num_solver_steps": 10, "network_evaluations": 11,
             "repeats": repeats, **_environment(config, model)}
 

@@ -1,5 +1,6 @@
 """The layers with their own backward pass: the leading-axis Linear (``mdiff_jax.model.layers.leading_axis_dense``),
-the last-axis Linear over many rows (``many_rows_dense``), the LayerNorm (``layer_norm_affine``) and the hashed dropout (``hashed_dropout``)."""
+the last-axis Linear over many rows (``many_rows_dense``), the LayerNorm (``layer_norm_affine``) and the hashed
+dropout (``hashed_dropout``)."""
 
 from __future__ import annotations
 

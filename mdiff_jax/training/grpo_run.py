@@ -32,10 +32,10 @@ Head selection (a ``selection`` block with ``every`` > 0; ``grpo_tiny`` has one)
 the first step and after every ``selection.every`` steps, the EMA head plans them (the deterministic planner,
 ``eval.seed``'s noise) and is scored by the strategy's own reward. At the strategy's last step its EMA head is
 replaced by the best one scored (the earliest of equal ones), which is then the head the run reports, saves and
-evaluates; ``results/<strategy>.json`` gives the ``selected_step`` and the ``validation_rewards``. The candidate and its score are part of the checkpoint, so a
-resumed run selects as an uninterrupted one. A finished strategy's EMA head is the selected one, so such a run
-cannot be extended (Table 3 and the trade-off sweep, which extend runs epoch by epoch, select nothing). The trained
-(non-EMA) tree keeps the last step's head.
+evaluates; ``results/<strategy>.json`` gives the ``selected_step`` and the ``validation_rewards``. The candidate and
+its score are part of the checkpoint, so a resumed run selects as an uninterrupted one. A finished strategy's EMA
+head is the selected one, so such a run cannot be extended (Table 3 and the trade-off sweep, which extend runs epoch
+by epoch, select nothing). The trained (non-EMA) tree keeps the last step's head.
 
 Resume: a workdir with checkpoints continues from the latest readable one; a strategy with its results file whose
 training the checkpoint covers is not rerun; the strategy in progress continues from its step, data position, old
