@@ -1,5 +1,6 @@
 """Evaluation program. ``--mode=closed_loop``: nuPlan-style closed-loop scores (closed_loop_metrics.md §2 - §9) of
-every strategy head plus the log-replay and constant-velocity baselines (:mod:`mdiff_jax.eval.closed_loop_eval`).
+every strategy head plus the log-replay and constant-velocity baselines (:mod:`mdiff_jax.eval.closed_loop_eval`),
+and with ``--log_replay_fractions`` the log's path driven slower or faster.
 
     python -m experiments.evaluate --mode=closed_loop --agents=nonreactive --workdir=/tmp/tiny \
         --data=/tmp/simdata --out=/tmp/eval/cls_nr.json --num=16
@@ -32,6 +33,19 @@ _STEPS = flags.DEFINE_integer("steps", None, "simulated samples T (default: 149 
 _INTERVAL = flags.DEFINE_integer("plan_interval", 1, "planner call interval in 0.1 s steps (1 = 10 Hz, 5 = 0.5 s)")
 _BASELINES = flags.DEFINE_bool("baselines", True, "also score log replay and constant velocity")
 _SEED = flags.DEFINE_integer("seed", 0, "planner noise seed")
+_LOG_REPLAY_AT = flags.DEFINE_list(
+    "log_replay_fractions", [], "closed_loop: also the log's path driven at these fractions of the log's progress, "
+    "e.g. 0.9,0.8 (what a speed change alone costs a planner that drives as the log does)")
+
+
+def _fractions() -> tuple[float, ...]:
+    try:
+        fractions = tuple(float(f) for f in _LOG_REPLAY_AT.value)
+    except ValueError:
+        raise app.UsageError(f"--log_replay_fractions must be numbers, got {','.join(_LOG_REPLAY_AT.value)}") from None
+    if any(not f > 0.0 for f in fractions):
+        raise app.UsageError(f"--log_replay_fractions must be positive, got {','.join(_LOG_REPLAY_AT.value)}")
+    return fractions
 
 
 def closed_loop_main():
@@ -39,6 +53,7 @@ def closed_loop_main():
         raise app.UsageError("give exactly one of --workdir and --random_init_config")
     if not _DATA.value or not _OUT.value:
         raise app.UsageError("--data and --out are required")
+    fractions = _fractions()
     config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value)
     scenarios, paths = closed_loop_eval.load_scenarios(_DATA.value, _NUM.value)
     try:
@@ -48,7 +63,7 @@ def closed_loop_main():
     result = closed_loop_eval.evaluate_closed_loop(
         config, params, scenarios, reactive=_AGENTS.value == "reactive", num_steps=num_steps,
         plan_interval=_INTERVAL.value, batch=_BATCH.value, seed=_SEED.value, baselines=_BASELINES.value, paths=paths,
-        log=lambda name, row: logging.info("%s: %s", name, row))
+        log=lambda name, row: logging.info("%s: %s", name, row), log_replay_fractions=fractions)
     out = Path(_OUT.value)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")

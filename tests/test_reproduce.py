@@ -101,6 +101,13 @@ def test_results_json_has_the_three_tables(run):
             assert len(scores) == results["meta"]["table3_num_scenarios"]
             assert abs(sum(scores) / len(scores) - point["score"]) < 1e-2
     assert results["orderings"][3]["paired_se"] >= 0.0
+    # The speed change alone, priced with the log's path at each design's speed ratio on the same scenarios.
+    cost = results["table3_speed_cost"]
+    assert 0.0 <= cost["log_replay"] <= 100.0
+    for design, points in results["table3"].items():
+        assert cost[design]["speed_ratio"] == pytest.approx(points["2"]["avg_speed"] / points["0"]["avg_speed"])
+        assert cost[design]["cost"] == pytest.approx(cost["log_replay"] - cost[design]["score"])
+    assert "the speed change alone costs the log replay" in results["orderings"][3]["detail"]
     meta = results["meta"]
     assert meta["profile"] == "full" and meta["table3_epoch_steps"] == 1 and meta["skipped_stages"] == []
     assert set(meta["stage_wall_s"]) == set(reproduce_run.STAGES)
@@ -140,6 +147,10 @@ def test_results_md_has_the_tables_beside_the_paper(run):
     assert "| planner | paper score | score |" in text and "| log_replay | - |" in text
     assert "| explicit | 20 |" not in text and "| implicit | 2 |" in text  # our epochs, the paper's at the same
     assert "| explicit | 0 | " in text and "| 5.0160 | " in text
+    cost = results["table3_speed_cost"]
+    assert (f"scores {cost['explicit']['score']:.2f} (explicit, x{cost['explicit']['speed_ratio']:.3f}), "
+            f"{cost['implicit']['score']:.2f} (implicit, x{cost['implicit']['speed_ratio']:.3f}), against the log "
+            f"replay's {cost['log_replay']:.2f}.") in text
     for check in results["orderings"]:
         noise = ", within noise" if check.get("within_noise") else ""
         verdict = ("holds" if check["holds"] else "does not hold") + noise
@@ -241,7 +252,7 @@ def test_second_invocation_resumes_without_rerunning(run, caplog):
     assert _mtimes(workdir) == before
     assert again["meta"]["skipped_stages"] == list(reproduce_run.STAGES)
     assert sum("complete, skipped" in r.getMessage() for r in caplog.records) == len(reproduce_run.STAGES)
-    for key in ("table1", "table2", "table3", "orderings"):
+    for key in ("table1", "table2", "table3", "table3_speed_cost", "orderings"):
         assert again[key] == results[key]
 
 

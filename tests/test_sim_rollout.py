@@ -1,6 +1,12 @@
 """Closed-loop simulator (closed_loop_metrics.md §2 - §7) on synthetic scenes: baselines' sanity scores, the
 strategy schedule without recompilation, planner intervals, reactive agents, the observation builder, benchmark."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import ml_collections
 import numpy as np
 import pytest
 
@@ -10,7 +16,10 @@ import jax.numpy as jnp
 from mdiff_jax.config import data_config as make_data_config
 from mdiff_jax.data.synthetic import generate_scenes
 from mdiff_jax.eval import closed_loop as cl
+from mdiff_jax.eval import closed_loop_eval
 from mdiff_jax.sim import rollout, scenario
+
+ROOT = Path(__file__).resolve().parents[1]
 
 STEPS = 60
 INDICES = (0, 1, 5, 9)  # left turn, ramp merge, curve with a lane change, left turn
@@ -71,6 +80,72 @@ def test_log_replay_scores_high_and_constant_velocity_lower(scn, data_config):
     assert log_score >= 90.0
     assert cv_score < log_score - 20.0
     assert log["drivable"].min() == 1.0 and log["no_collision"].min() == 1.0
+
+
+def _log_observation(poses):
+    """An observation holding only what the log-replay planners read: the logged future [B, F, 3]."""
+    return {"log_future": jnp.asarray(poses, jnp.float32)}
+
+
+def _arc_length(xy):
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=-1))])
+
+
+def test_log_replay_at_one_is_the_log_and_scales_progress_along_its_path():
+    k = np.arange(1, 81) * 0.1
+    heading = 0.3 * k  # a left curve at 10 m/s
+    xy = np.stack([np.cumsum(np.cos(heading)), np.cumsum(np.sin(heading))], -1)
+    curve = np.concatenate([xy, heading[:, None]], -1)[None]
+    straight = np.stack([10.0 * k, np.zeros_like(k), np.zeros_like(k)], -1)[None]
+    obs = _log_observation(np.concatenate([curve, straight]))
+    np.testing.assert_allclose(rollout.log_replay_at(1.0)(obs, 0, None), rollout.log_replay_planner(obs, 0, None),
+                               atol=1e-4)
+    # On a straight log at 10 m/s: half the progress, and past the log's end the path goes straight on.
+    for fraction in (0.5, 1.5):
+        plan = np.asarray(rollout.log_replay_at(fraction)(obs, 0, None))[1, 0]
+        np.testing.assert_allclose(plan[:, 0], fraction * 10.0 * k, atol=1e-3)
+        np.testing.assert_allclose(plan[:, 1:], np.broadcast_to([0.0, 1.0, 0.0], (80, 3)), atol=1e-6)
+    # On the curve the plan stays on the logged path and covers 0.7 of its length, heading along it.
+    plan = np.asarray(rollout.log_replay_at(0.7)(obs, 0, None))[0, 0]
+    path = np.concatenate([[[0.0, 0.0]], xy])
+    dense = np.stack([np.interp(np.linspace(0, 80, 8001), np.arange(81), path[:, i]) for i in (0, 1)], -1)
+    assert np.min(np.linalg.norm(plan[:, None, :2] - dense[None], axis=-1), axis=1).max() < 0.01
+    np.testing.assert_allclose(_arc_length(np.concatenate([[[0.0, 0.0]], plan[:, :2]]))[-1],
+                               0.7 * _arc_length(path)[-1], rtol=1e-3)
+    np.testing.assert_allclose(np.hypot(plan[:, 2], plan[:, 3]), 1.0, atol=1e-5)
+    with pytest.raises(ValueError, match="must be positive, got 0.0"):
+        rollout.log_replay_at(0.0)
+
+
+def test_log_replay_at_a_lower_speed_drives_slower_and_progresses_less(scn, data_config):
+    _, log = run(rollout.log_replay_planner, scn, data_config)
+    _, slow = run(rollout.log_replay_at(0.7), scn, data_config)
+    assert np.all(slow["mean_speed"] < 0.9 * log["mean_speed"])
+    assert np.all(slow["progress"] < log["progress"])
+    assert cl.summarize(slow)["score"] < cl.summarize(log)["score"]
+
+
+def test_closed_loop_evaluation_adds_the_log_at_each_fraction(scenes, data_config):
+    scenarios = [scenario.from_scene(s) for s in scenes]
+    config = ml_collections.ConfigDict({"data": data_config.to_dict()})
+    result = closed_loop_eval.evaluate_closed_loop(config, None, scenarios, num_steps=STEPS, strategies=(),
+                                                   baselines=False, log_replay_fractions=(1.0, 0.7))
+    assert result["strategies"] == {} and "log_replay" not in result
+    assert list(result["log_replay_at"]) == ["1.000", "0.700"]
+    assert list(result["per_scenario_score"]) == ["log_replay_at_1.000", "log_replay_at_0.700"]
+    _, log = run(rollout.log_replay_planner, scn=scenario.stack(scenarios), data_config=data_config)
+    assert result["log_replay_at"]["1.000"]["score"] == pytest.approx(cl.summarize(log)["score"], abs=0.5)
+    assert result["log_replay_at"]["0.700"]["mean_speed"] < result["log_replay_at"]["1.000"]["mean_speed"]
+    assert "| log replay at 0.700x | " in closed_loop_eval.markdown_table(result)
+
+
+def test_evaluate_refuses_a_fraction_that_is_not_positive(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "experiments.evaluate", "--mode=closed_loop", "--random_init_config=x.py",
+         f"--data={tmp_path}", f"--out={tmp_path / 'o.json'}", "--log_replay_fractions=0.9,-1"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert result.returncode != 0
+    assert "--log_replay_fractions must be positive, got 0.9,-1" in result.stderr
 
 
 def test_off_road_planner_gets_zero_drivable(scn, data_config):

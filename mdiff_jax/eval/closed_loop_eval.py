@@ -98,9 +98,14 @@ def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive
     return closed_loop.summarize(per_scenario), per_scenario
 
 
+def log_replay_at_name(fraction: float) -> str:
+    """The key of :func:`mdiff_jax.sim.rollout.log_replay_at`'s row in ``result["log_replay_at"]``."""
+    return f"{float(fraction):.3f}"
+
+
 def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, num_steps: int | None = None,
                          plan_interval: int = 1, batch: int = 16, seed: int = 0, baselines: bool = True,
-                         strategies=None, paths=(), log=None) -> dict:
+                         strategies=None, paths=(), log=None, log_replay_fractions=()) -> dict:
     """Table 2 on ``scenarios``: the score and its components for each head and (``baselines``) the baselines.
 
     Args:
@@ -112,11 +117,14 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
       batch, seed: scenarios per rollout batch; planner noise.
       paths: the scenarios' files (their stems are recorded).
       log: called as ``log(name, row)`` after each planner.
+      log_replay_fractions: also the log's path driven at these fractions of the log's progress
+        (:func:`mdiff_jax.sim.rollout.log_replay_at`), each planning every step as the baselines do.
 
     Returns:
       ``{"num_scenarios", "agents", "plan_interval", "num_steps", "scenarios", "strategies": {head: row},
-      "log_replay": row, "constant_velocity": row, "per_scenario_score": {name: [score x 100]}}`` with rows of
-      :data:`COLUMNS`.
+      "log_replay": row, "constant_velocity": row, "log_replay_at": {log_replay_at_name(fraction): row},
+      "per_scenario_score": {name: [score x 100]}}`` with rows of :data:`COLUMNS` (``log_replay_at`` only with
+      fractions; its per-scenario scores are named ``log_replay_at_<fraction>``).
     """
     from mdiff_jax.model import network
 
@@ -127,18 +135,24 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
               "plan_interval": plan_interval, "num_steps": num_steps, "scenarios": [Path(p).stem for p in paths],
               "strategies": {}, "per_scenario_score": {}}
     names = network.strategy_names(config) if strategies is None else tuple(strategies)
-    model = rollout.model_planner(params, config)
-    model_fn = functools.partial(model_rollout(config, current=int(scenarios[0]["current_index"]),
-                                               num_steps=num_steps, plan_interval=plan_interval, reactive=reactive),
-                                 params)
-    runs = [(name, model, network.strategy_index(config, name), plan_interval, model_fn) for name in names]
+    runs = []
+    if names:
+        model = rollout.model_planner(params, config)
+        model_fn = functools.partial(model_rollout(config, current=int(scenarios[0]["current_index"]),
+                                                   num_steps=num_steps, plan_interval=plan_interval,
+                                                   reactive=reactive), params)
+        runs += [(name, model, network.strategy_index(config, name), plan_interval, model_fn) for name in names]
     runs += [(name, planner, 0, 1, None) for name, planner in (BASELINES if baselines else ())]
+    at = {f"log_replay_at_{log_replay_at_name(f)}": rollout.log_replay_at(float(f)) for f in log_replay_fractions}
+    runs += [(name, planner, 0, 1, None) for name, planner in at.items()]
     for name, planner, strategy_id, interval, fn in runs:
         summary, per = evaluate_planner(planner, scenarios, strategy_id=strategy_id, plan_interval=interval,
                                         rollout_fn=fn, **common)
         row = keep(summary)
         if name in names:
             result["strategies"][name] = row
+        elif name in at:
+            result.setdefault("log_replay_at", {})[name.removeprefix("log_replay_at_")] = row
         else:
             result[name] = row
         result["per_scenario_score"][name] = [round(100.0 * float(v), 3) for v in per["score"]]
@@ -153,6 +167,7 @@ def markdown_table(result: dict) -> str:
     for name, _ in BASELINES:
         if name in result:
             rows[name] = result[name]
+    rows.update({f"log replay at {fraction}x": row for fraction, row in result.get("log_replay_at", {}).items()})
     lines = [f"Closed loop ({result['agents']}), {result['num_scenarios']} scenarios; score ×100, metrics 0-1, "
              "mean speed m/s", "", "| planner | " + " | ".join(COLUMNS) + " |",
              "|---|" + "---|" * len(COLUMNS)]

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from mdiff_jax.eval.closed_loop_eval import BASELINES, COLUMNS as TABLE2_COLUMNS
+from mdiff_jax.eval.closed_loop_eval import BASELINES, COLUMNS as TABLE2_COLUMNS, log_replay_at_name
 
 TABLE1_COLUMNS = ("velocity", "acceleration", "jerk", "low_speed_pct", "mid_speed_pct", "high_speed_pct")
 # Beside the paper's columns: the plan's start offset (``open_loop.TABLE1_COLUMNS``), the junction behind most of
@@ -125,6 +125,29 @@ def table3_shift(design_rows: dict) -> tuple[float, float]:
     return first["avg_speed"] - last["avg_speed"], first["score"] - last["score"]
 
 
+def table3_speed_ratio(design_rows: dict) -> float:
+    """The last epoch's average speed over the first's, for one design's Table 3 rows."""
+    epochs = _epochs(design_rows)
+    return design_rows[epochs[-1]]["avg_speed"] / design_rows[epochs[0]]["avg_speed"]
+
+
+def speed_cost_summary(log_replay_at: dict, design_rows: dict) -> dict:
+    """Table 3's speed-change reference: ``{"log_replay": score, design: {"speed_ratio", "score", "cost"}}``.
+
+    ``log_replay_at`` holds the closed-loop rows of the log's path driven at 1 and at each design's speed ratio
+    (:func:`mdiff_jax.eval.closed_loop_eval.evaluate_closed_loop`'s ``log_replay_at``, keyed by
+    ``log_replay_at_name``): the cost is what the speed change alone takes from a planner that otherwise drives as the
+    log does, the effect the paper's score claim rests on, to set beside the noise of the score margin.
+    """
+    full = log_replay_at[log_replay_at_name(1.0)]["score"]
+    out = {"log_replay": float(full)}
+    for design, rows in design_rows.items():
+        ratio = table3_speed_ratio(rows)
+        score = float(log_replay_at[log_replay_at_name(ratio)]["score"])
+        out[design] = {"speed_ratio": float(ratio), "score": score, "cost": float(full) - score}
+    return out
+
+
 def _per_head(values: dict) -> str:
     """``head value, ...`` to three decimals: the figures behind an ordering."""
     return ", ".join(f"{h} {x:.3f}" for h, x in values.items())
@@ -184,6 +207,10 @@ def orderings(results: dict) -> list[dict]:
                 score_claim["paired_se"] = se
                 score_claim["detail"] += f", paired standard error {se:.2f}"
             score_claim["within_noise"] = bool(abs(margin) < noise)
+        cost = results.get("table3_speed_cost", {})
+        if all(d in cost for d in DESIGNS):
+            score_claim["detail"] += "; the speed change alone costs the log replay " + ", ".join(
+                f"{cost[d]['cost']:.2f} ({d}, speed x{cost[d]['speed_ratio']:.3f})" for d in DESIGNS)
         out.append(score_claim)
     return out
 
@@ -222,8 +249,9 @@ def table2_markdown(table2: dict) -> list[str]:
     return lines
 
 
-def table3_markdown(table3: dict) -> list[str]:
-    """Table 3 lines: per design and epoch our average speed and score, and the paper's at the same epoch."""
+def table3_markdown(table3: dict, speed_cost: dict | None = None) -> list[str]:
+    """Table 3 lines: per design and epoch our average speed and score, and the paper's at the same epoch; then,
+    with ``speed_cost`` (:func:`speed_cost_summary`), what each design's speed change alone costs the log replay."""
     rows = []
     for design, points in table3.items():
         paper = PAPER["table3"].get(design, {})
@@ -231,7 +259,14 @@ def table3_markdown(table3: dict) -> list[str]:
             p = paper.get(epoch, {})
             rows.append([design, epoch, _cell(points[epoch]["avg_speed"], 4), _cell(p.get("avg_speed"), 4),
                          _cell(points[epoch]["score"]), _cell(p.get("score"))])
-    return _table(["reward design", "epoch", "avg speed", "paper avg speed", "score", "paper score"], rows)
+    lines = _table(["reward design", "epoch", "avg speed", "paper avg speed", "score", "paper score"], rows)
+    designs = [d for d in table3 if d in (speed_cost or {})]
+    if designs:
+        priced = ", ".join(f"{speed_cost[d]['score']:.2f} ({d}, x{speed_cost[d]['speed_ratio']:.3f})" for d in designs)
+        lines += ["", "The speed change alone, priced on the same scenarios: the log's path driven at each design's "
+                      f"last-to-first speed ratio scores {priced}, against the log replay's "
+                      f"{speed_cost['log_replay']:.2f}."]
+    return lines
 
 
 def tradeoff_ranking(rows: dict, reference: str) -> list[dict]:
@@ -313,7 +348,8 @@ def results_markdown(results: dict) -> str:
              f"Profile `{meta.get('profile', '?')}`, synthetic scenes (not nuPlan): the values are not comparable "
              "with the paper's, the orderings are.", ""]
     notes = _notes(meta)
-    renders = {"table1": table1_markdown, "table2": table2_markdown, "table3": table3_markdown}
+    renders = {"table1": table1_markdown, "table2": table2_markdown,
+               "table3": lambda t3: table3_markdown(t3, results.get("table3_speed_cost"))}
     for key, render in renders.items():
         if key in results:
             lines += [f"## {TITLES[key]}", "", f"{notes[key]} Paper: {PAPER_SOURCES[key]}.", ""]

@@ -8,8 +8,8 @@ is called once per planning step on the whole batch.
 A planner is a pure function ``planner(observation, strategy_id, rng) -> [B, P, F, 4]`` (x, y, cos, sin in the
 ego frame of the observation; agent 0 is the ego) closed over its parameters. ``observation`` holds the model's
 ``scene.INPUT_KEYS`` plus ``log_future`` [B, F, 3] (F = ``data_config.future_len``: the expert's logged future
-in the same frame, for the log-replay baseline). The strategy id at step t is ``schedule[t]`` (a traced int array: changing it mid-episode
-needs no recompilation).
+in the same frame, for the log-replay baselines). The strategy id at step t is ``schedule[t]`` (a traced int
+array: changing it mid-episode needs no recompilation).
 """
 
 from __future__ import annotations
@@ -39,6 +39,44 @@ def log_replay_planner(obs, strategy_id, rng):
     del strategy_id, rng
     f = obs["log_future"]
     return jnp.concatenate([f[..., :2], jnp.cos(f[..., 2:3]), jnp.sin(f[..., 2:3])], -1)[:, None]
+
+
+def log_replay_at(fraction: float) -> Planner:
+    """Baseline: the expert's logged path, driven at ``fraction`` of the expert's progress (1: log replay's path).
+
+    Waypoint k is the point of the polyline [current position, logged future] at ``fraction`` times the arc length
+    up to the logged pose k: the plan keeps the log's route and scales its progress uniformly. Past the log's last
+    pose (``fraction`` > 1) the path goes straight on. It prices a speed change alone: what driving slower or faster
+    costs a planner that otherwise drives as the log does (the reproduction's Table 3 reference; BUILD_NOTES,
+    Results, session 17).
+
+    Raises:
+        ValueError: ``fraction`` is not positive.
+    """
+    if not fraction > 0.0:
+        raise ValueError(f"log_replay_at: the fraction of the expert's progress must be positive, got {fraction}")
+
+    def planner(obs, strategy_id, rng):
+        del strategy_id, rng
+        poses = obs["log_future"]  # [B, F, 3]
+        path = jnp.concatenate([jnp.zeros_like(poses[:, :1]), poses], 1)
+        direction = jnp.concatenate([jnp.cos(path[..., 2:3]), jnp.sin(path[..., 2:3])], -1)
+        xy = path[..., :2]
+        tail = xy[:, -1] - xy[:, -2]
+        tail = tail / jnp.maximum(jnp.linalg.norm(tail, axis=-1, keepdims=True), 1e-6)
+        xy = jnp.concatenate([xy, xy[:, -1:] + 1e4 * tail[:, None]], 1)  # the straight continuation
+        direction = jnp.concatenate([direction, direction[:, -1:]], 1)
+        # 1 um more per segment keeps the arc length increasing where the expert stands still (for interp).
+        length = jnp.cumsum(jnp.linalg.norm(jnp.diff(xy, axis=1), axis=-1) + 1e-6, 1)
+        length = jnp.concatenate([jnp.zeros_like(length[:, :1]), length], 1)
+        along = jax.vmap(lambda queries, knots, values: jax.vmap(
+            lambda column: jnp.interp(queries, knots, column), in_axes=-1, out_axes=-1)(values))
+        queries = fraction * length[:, 1:poses.shape[1] + 1]
+        waypoints, heading = along(queries, length, xy), along(queries, length, direction)
+        heading = heading / jnp.maximum(jnp.linalg.norm(heading, axis=-1, keepdims=True), 1e-6)
+        return jnp.concatenate([waypoints, heading], -1)[:, None]
+
+    return planner
 
 
 def constant_velocity_planner(obs, strategy_id, rng):

@@ -20,7 +20,9 @@ table3     (f) paper Table 3: explicit vs implicit rewards for ``table3_strategy
            ``table3.epochs`` of ``table3.epoch_steps`` GRPO steps each: one GRPO run per design, extended epoch
            by epoch (``run_grpo`` again with a larger ``train.num_steps`` continues it), each epoch's EMA head
            scored for its open-loop average speed (the GRPO run's own held-out evaluation) and its non-reactive
-           closed-loop score; epoch 0 is the transferred head
+           closed-loop score; epoch 0 is the transferred head. Then the price of the speed change alone: the
+           log's path driven at each design's last-to-first speed ratio (:func:`mdiff_jax.sim.rollout.log_replay_at`)
+           on the same scenarios
 tradeoff   (f') beyond the paper: the ``tradeoff_variants`` of the GRPO config (KL weight, ratio, safety weights,
            step size) for ``tradeoff_strategy``, explicit rewards, each run scored as Table 3 after each of
            ``tradeoff.steps`` steps (none: the stage records an empty sweep)
@@ -28,8 +30,8 @@ figures    (g) every head on a held-out scene and the speed / acceleration profi
            (:mod:`mdiff_jax.eval.figures`), the Table 3 trade-off plot (ours and the paper's) and the sweep's
 =========  ======================================================================================================
 
-Then ``results.json`` (``table1``, ``table2``, ``table3``, ``tradeoff``, ``orderings``, with a sweep
-``tradeoff_ranking`` against ``tradeoff_reference``, ``meta``) and ``results.md``
+Then ``results.json`` (``table1``, ``table2``, ``table3``, ``table3_speed_cost``, ``tradeoff``, ``orderings``,
+with a sweep ``tradeoff_ranking`` against ``tradeoff_reference``, ``meta``) and ``results.md``
 (:func:`mdiff_jax.eval.reproduce.results_markdown`) are written to ``workdir``. The evaluations use the
 pre-training run's held-out scenes (their ``sim_*`` logs for the closed loop).
 
@@ -281,7 +283,8 @@ class Reproduction:
             c.selection.every = 0
         return c
 
-    def closed_loop(self, config, params, num_scenarios: int, reactive: bool, strategies=None, baselines=True):
+    def closed_loop(self, config, params, num_scenarios: int, reactive: bool, strategies=None, baselines=True,
+                    log_replay_fractions=()):
         from mdiff_jax.eval import closed_loop_eval
 
         t2 = self.config.table2
@@ -289,7 +292,7 @@ class Reproduction:
         return closed_loop_eval.evaluate_closed_loop(
             config, params, scenarios, reactive=reactive, num_steps=int(t2.num_steps),
             plan_interval=int(t2.plan_interval), batch=int(t2.batch_size), seed=int(self.config.seed),
-            baselines=baselines, strategies=strategies, paths=paths,
+            baselines=baselines, strategies=strategies, paths=paths, log_replay_fractions=log_replay_fractions,
             log=lambda name, row: logging.info("  %s: score %.2f, mean speed %.2f m/s", name, row["score"],
                                                row["mean_speed"]))
 
@@ -422,7 +425,26 @@ class Reproduction:
         configs = {design: self.scored_grpo_config(c.table3_strategy, design, t3.num_scenes)
                    for design in c.table3_designs}
         epochs = {str(e): e * int(t3.epoch_steps) for e in sorted({int(e) for e in t3.epochs})}
-        return {"rows": self.curves(directory, configs, epochs, int(t3.num_scenarios))}
+        rows = self.curves(directory, configs, epochs, int(t3.num_scenarios))
+        return {"rows": rows, "speed_cost": self.speed_cost(directory, rows, int(t3.num_scenarios))}
+
+    def speed_cost(self, directory: Path, rows: dict, num_scenarios: int) -> dict:
+        """What each design's speed change alone costs a planner that drives as the log does
+        (:func:`mdiff_jax.eval.reproduce.speed_cost_summary`), on Table 3's closed-loop scenarios; {} with fewer
+        than two epochs."""
+        from mdiff_jax.eval.reproduce import speed_cost_summary, table3_speed_ratio
+
+        if any(len(points) < 2 for points in rows.values()):
+            return {}
+        fractions = (1.0, *(table3_speed_ratio(points) for points in rows.values()))
+
+        def evaluate():
+            logging.info(" the log's path at the speed ratios %s", ", ".join(f"{f:.3f}" for f in fractions))
+            return self.closed_loop(self.model_config, None, num_scenarios, False, strategies=(), baselines=False,
+                                    log_replay_fractions=fractions)
+
+        result = self.cached(directory / "speed_cost.json", evaluate)
+        return speed_cost_summary(result["log_replay_at"], rows)
 
     def tradeoff(self, directory: Path) -> dict:
         t = self.config.tradeoff
@@ -478,6 +500,8 @@ class Reproduction:
         figures = self.stage("figures", lambda d: self.figures(d, table3["rows"], tradeoff["rows"]))
         results = {"table1": table1["rows"], "table2": table2["rows"], "table3": table3["rows"],
                    "tradeoff": tradeoff["rows"]}
+        if table3.get("speed_cost"):  # absent from a Table 3 stage completed before session 17
+            results["table3_speed_cost"] = table3["speed_cost"]
         t2 = self.config.table2
         meta = {
             "profile": self.config.profile, "strategies": list(self.config.strategies),
