@@ -9,9 +9,11 @@ K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. 
 ``plan`` call), ``plan_all_over_plan`` (their ratio; the four are timed in turn, call by call) and
 ``compiler_options`` (the planner's XLA options, ``xla_options.planning_compiler_options``). ``train``:
 ``train_step_ms`` at ``--batch`` (default 32), dropout on, every slot valid, ``examples_per_sec``, the step's
-``compiler_options`` (``config.train.ynn_fusion``) and ``host_memory_retained`` (``mdiff_jax.host_memory``, set for
-``train`` as ``experiments.pretrain`` sets it). ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop rollout of ``--batch`` (default 16)
-synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
+matrix products (``matmul_gflop``, counted from its jaxpr), this machine's rate on a 2048^3 product
+(``peak_matmul_gflops``) and the products' time at that rate (``matmul_floor_ms``; :mod:`mdiff_jax.flops`), the
+step's ``compiler_options`` (``config.train.ynn_fusion``) and ``host_memory_retained`` (``mdiff_jax.host_memory``,
+set for ``train`` as ``experiments.pretrain`` sets it). ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop
+rollout of ``--batch`` (default 16) synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
 GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts
 alone (one call, encoder included) and ``grpo_over_sampling``, the median per-round ratio of the two
 (``mdiff_jax.rl.grpo.benchmark``).
@@ -28,7 +30,7 @@ import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
 
-from mdiff_jax import host_memory
+from mdiff_jax import flops, host_memory
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
 from mdiff_jax.model import network
@@ -117,7 +119,10 @@ def benchmark_train(config, repeats: int, batch: int = 32) -> dict:
         jax.block_until_ready(m)
 
     step_ms = median_ms(one_step, repeats)
+    matmul_gflop = flops.matmul_flops(step, holder["state"], scene) / 1e9
+    peak = flops.peak_matmul_gflops()
     return {"what": "train", "batch": batch, "train_step_ms": step_ms, "examples_per_sec": batch / step_ms * 1000.0,
+            "matmul_gflop": matmul_gflop, "peak_matmul_gflops": peak, "matmul_floor_ms": matmul_gflop / peak * 1e3,
             "compile_s": compile_s, "augment": bool(config.train.augment), "dropout": True,
             "host_memory_retained": host_memory.retained(),
             "compiler_options": training_compiler_options(config.train.ynn_fusion) or {}}

@@ -7,7 +7,11 @@ from pathlib import Path
 
 import pytest
 
+import jax
+import jax.numpy as jnp
+
 from experiments import benchmark
+from mdiff_jax.flops import matmul_flops
 from mdiff_jax.timing import interleaved_median_ms
 from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
 
@@ -39,3 +43,26 @@ def test_train_benchmark_reports_the_step_it_times():
     assert result["batch"] == 4 and result["train_step_ms"] > 0
     assert result["examples_per_sec"] == pytest.approx(4 / result["train_step_ms"] * 1000.0)
     assert result["compiler_options"] == (training_compiler_options(config.train.ynn_fusion) or {})
+    assert result["matmul_gflop"] > 0 and result["peak_matmul_gflops"] > 0
+    assert result["matmul_floor_ms"] == pytest.approx(result["matmul_gflop"] / result["peak_matmul_gflops"] * 1e3)
+
+
+def test_matmul_flops_counts_products_through_loops_branches_and_gradients():
+    x, w = jnp.ones((8, 16)), jnp.ones((16, 4))
+    one = 2 * 8 * 16 * 4
+    assert matmul_flops(lambda x, w: x @ w, x, w) == one
+    assert matmul_flops(lambda x, w: jnp.tanh(x @ w) + 1.0, x, w) == one  # elementwise work is not counted
+    assert matmul_flops(jax.jit(lambda x, w: x @ w), x, w) == one  # inside a pjit
+    # A batched product: [3, 8, 16] x [3, 16, 4].
+    assert matmul_flops(lambda a, b: jnp.einsum("bij,bjk->bik", a, b), jnp.ones((3, 8, 16)), jnp.ones((3, 16, 4))) == (
+        3 * one)
+    # A scan's body times its length; a fori_loop with static bounds is a scan.
+    scanned = lambda x, w: jax.lax.scan(lambda c, _: (c @ w[:, :16], None), x, None, length=5)[0]  # noqa: E731
+    assert matmul_flops(scanned, x, jnp.ones((16, 16))) == 5 * 2 * 8 * 16 * 16
+    looped = lambda x, w: jax.lax.fori_loop(0, 7, lambda i, c: c @ w, x)  # noqa: E731
+    assert matmul_flops(looped, x, jnp.ones((16, 16))) == 7 * 2 * 8 * 16 * 16
+    # Of a switch's branches only the costliest runs.
+    switch = lambda i, x, w: jax.lax.switch(i, [lambda: x @ w, lambda: (x @ w) @ jnp.ones((4, 4))])  # noqa: E731
+    assert matmul_flops(switch, 0, x, w) == one + 2 * 8 * 4 * 4
+    # The gradient with respect to w alone: the forward product and one backward product (x^T g).
+    assert matmul_flops(jax.grad(lambda w, x: jnp.sum(x @ w)), w, x) == 2 * one
