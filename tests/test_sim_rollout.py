@@ -113,6 +113,11 @@ def test_log_replay_at_one_is_the_log_and_scales_progress_along_its_path():
     np.testing.assert_allclose(_arc_length(np.concatenate([[[0.0, 0.0]], plan[:, :2]]))[-1],
                                0.7 * _arc_length(path)[-1], rtol=1e-3)
     np.testing.assert_allclose(np.hypot(plan[:, 2], plan[:, 3]), 1.0, atol=1e-5)
+    # An expert that waits 2 s, then drives at 10 m/s: the plan waits too, with no NaN from the repeated knots.
+    waiting = np.stack([np.maximum(k - 2.0, 0.0) * 10.0, np.zeros_like(k), np.zeros_like(k)], -1)[None]
+    plan = np.asarray(rollout.log_replay_at(0.5)(_log_observation(waiting), 0, None))[0, 0]
+    assert np.isfinite(plan).all()
+    np.testing.assert_allclose(plan[:, 0], 0.5 * waiting[0, :, 0], atol=1e-4)
     with pytest.raises(ValueError, match="must be positive, got 0.0"):
         rollout.log_replay_at(0.0)
 

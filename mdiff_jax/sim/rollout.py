@@ -66,8 +66,8 @@ def log_replay_at(fraction: float) -> Planner:
         tail = tail / jnp.maximum(jnp.linalg.norm(tail, axis=-1, keepdims=True), 1e-6)
         xy = jnp.concatenate([xy, xy[:, -1:] + 1e4 * tail[:, None]], 1)  # the straight continuation
         direction = jnp.concatenate([direction, direction[:, -1:]], 1)
-        # 1 um more per segment keeps the arc length increasing where the expert stands still (for interp).
-        length = jnp.cumsum(jnp.linalg.norm(jnp.diff(xy, axis=1), axis=-1) + 1e-6, 1)
+        # Where the expert stands still two knots share a length; jnp.interp then takes the first one's value.
+        length = jnp.cumsum(jnp.linalg.norm(jnp.diff(xy, axis=1), axis=-1), 1)
         length = jnp.concatenate([jnp.zeros_like(length[:, :1]), length], 1)
         along = jax.vmap(lambda queries, knots, values: jax.vmap(
             lambda column: jnp.interp(queries, knots, column), in_axes=-1, out_axes=-1)(values))
