@@ -13,10 +13,10 @@ matrix products (``matmul_gflop``, counted from its jaxpr), this machine's rate 
 (``peak_matmul_gflops``) and the products' time at that rate (``matmul_floor_ms``; :mod:`mdiff_jax.flops`), the
 step's ``compiler_options`` (``config.train.ynn_fusion``) and ``host_memory_retained`` (``mdiff_jax.host_memory``,
 set for ``train`` as ``experiments.pretrain`` sets it). ``sim``: ``sim_seconds_per_wall_second`` of a closed-loop
-rollout of ``--batch`` (default 16) synthetic scenarios with the (randomly initialised) model planning at every step. ``grpo``: ``grpo_step_ms`` of one
-GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes, ``sampling_ms`` of the G x B rollouts
-alone (one call, encoder included) and ``grpo_over_sampling``, the median per-round ratio of the two
-(``mdiff_jax.rl.grpo.benchmark``).
+rollout of ``--batch`` (default 16) synthetic scenarios with the (randomly initialised) model planning at every step.
+``grpo``: ``grpo_step_ms`` of one GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes,
+``sampling_ms`` of the G x B rollouts alone (one call, encoder included) and ``grpo_over_sampling``, the median
+per-round ratio of the two (``mdiff_jax.rl.grpo.benchmark``).
 """
 
 from __future__ import annotations
