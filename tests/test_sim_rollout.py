@@ -82,52 +82,59 @@ def test_log_replay_scores_high_and_constant_velocity_lower(scn, data_config):
     assert log["drivable"].min() == 1.0 and log["no_collision"].min() == 1.0
 
 
-def _log_observation(poses):
-    """An observation holding only what the log-replay planners read: the logged future [B, F, 3]."""
-    return {"log_future": jnp.asarray(poses, jnp.float32)}
+def _log_observation(poses, step=0, horizon=80):
+    """What the log-replay planners read when the ego is at the logged pose of step ``step``: ``poses`` [B, L, 3] are
+    the logged poses from the first simulated step on, in the ego frame."""
+    poses = jnp.asarray(poses, jnp.float32)
+    return {"log_poses": poses, "log_future": poses[:, step + 1:step + 1 + horizon]}
 
 
-def _arc_length(xy):
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=-1))])
-
-
-def test_log_replay_at_one_is_the_log_and_scales_progress_along_its_path():
-    k = np.arange(1, 81) * 0.1
-    heading = 0.3 * k  # a left curve at 10 m/s
-    xy = np.stack([np.cumsum(np.cos(heading)), np.cumsum(np.sin(heading))], -1)
+def test_log_replay_at_one_is_the_log_and_scales_the_pace_along_its_path():
+    j = np.arange(300) * 0.1
+    heading = 0.3 * np.minimum(j, 8.0)  # a left curve at 10 m/s, starting at the ego
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([np.cos(heading), np.sin(heading)], -1)[:-1], 0)])
     curve = np.concatenate([xy, heading[:, None]], -1)[None]
-    straight = np.stack([10.0 * k, np.zeros_like(k), np.zeros_like(k)], -1)[None]
-    obs = _log_observation(np.concatenate([curve, straight]))
+    straight = np.stack([10.0 * j, np.zeros_like(j), np.zeros_like(j)], -1)[None]
+    logs = np.concatenate([curve, straight])
+    obs = _log_observation(logs)
     np.testing.assert_allclose(rollout.log_replay_at(1.0)(obs, 0, None), rollout.log_replay_planner(obs, 0, None),
                                atol=1e-4)
-    # On a straight log at 10 m/s: half the progress, and past the log's end the path goes straight on.
-    for fraction in (0.5, 1.5):
-        plan = np.asarray(rollout.log_replay_at(fraction)(obs, 0, None))[1, 0]
+    k = np.arange(1, 81) * 0.1
+    # On the straight log at 10 m/s, at half and 1.2x the pace, and with the ego at the log's step 7, 1.3 m to the
+    # side: the plan starts from the ego's own place on the path.
+    for fraction, step in ((0.5, 0), (1.2, 0), (0.5, 7), (1.0, 7)):
+        in_ego_frame = logs.copy()
+        in_ego_frame[1, :, :2] -= [10.0 * 0.1 * step, 1.3 if step else 0.0]
+        plan = np.asarray(rollout.log_replay_at(fraction)(_log_observation(in_ego_frame, step), 0, None))[1, 0]
         np.testing.assert_allclose(plan[:, 0], fraction * 10.0 * k, atol=1e-3)
-        np.testing.assert_allclose(plan[:, 1:], np.broadcast_to([0.0, 1.0, 0.0], (80, 3)), atol=1e-6)
-    # On the curve the plan stays on the logged path and covers 0.7 of its length, heading along it.
+        np.testing.assert_allclose(plan[:, 1:], np.broadcast_to([-1.3 if step else 0.0, 1.0, 0.0], (80, 3)),
+                                   atol=1e-5)
+    # On the curve the plan stays on the logged path, at 0.7 of the logged speed, heading along it.
     plan = np.asarray(rollout.log_replay_at(0.7)(obs, 0, None))[0, 0]
-    path = np.concatenate([[[0.0, 0.0]], xy])
-    dense = np.stack([np.interp(np.linspace(0, 80, 8001), np.arange(81), path[:, i]) for i in (0, 1)], -1)
+    dense = np.stack([np.interp(np.linspace(0, 299, 29901), np.arange(300), xy[:, i]) for i in (0, 1)], -1)
     assert np.min(np.linalg.norm(plan[:, None, :2] - dense[None], axis=-1), axis=1).max() < 0.01
-    np.testing.assert_allclose(_arc_length(np.concatenate([[[0.0, 0.0]], plan[:, :2]]))[-1],
-                               0.7 * _arc_length(path)[-1], rtol=1e-3)
+    speed = np.linalg.norm(np.diff(plan[:, :2], axis=0), axis=-1) / 0.1
+    np.testing.assert_allclose(speed, 7.0, rtol=2e-2)
     np.testing.assert_allclose(np.hypot(plan[:, 2], plan[:, 3]), 1.0, atol=1e-5)
-    # An expert that waits 2 s, then drives at 10 m/s: the plan waits too, with no NaN from the repeated knots.
-    waiting = np.stack([np.maximum(k - 2.0, 0.0) * 10.0, np.zeros_like(k), np.zeros_like(k)], -1)[None]
+    # An expert that waited 2 s where the ego is, then drove at 10 m/s: the plan waits as long, then goes at half.
+    waiting = np.stack([np.maximum(j - 2.0, 0.0) * 10.0, np.zeros_like(j), np.zeros_like(j)], -1)[None]
     plan = np.asarray(rollout.log_replay_at(0.5)(_log_observation(waiting), 0, None))[0, 0]
-    assert np.isfinite(plan).all()
-    np.testing.assert_allclose(plan[:, 0], 0.5 * waiting[0, :, 0], atol=1e-4)
+    np.testing.assert_allclose(plan[:, 0], 0.5 * np.maximum(k - 2.0, 0.0) * 10.0, atol=1e-4)
     with pytest.raises(ValueError, match="must be positive, got 0.0"):
         rollout.log_replay_at(0.0)
 
 
-def test_log_replay_at_a_lower_speed_drives_slower_and_progresses_less(scn, data_config):
+def test_log_replay_at_a_lower_pace_drives_slower_on_the_logged_path(scn, data_config):
     _, log = run(rollout.log_replay_planner, scn, data_config)
     _, slow = run(rollout.log_replay_at(0.7), scn, data_config)
-    assert np.all(slow["mean_speed"] < 0.9 * log["mean_speed"])
+    _, same = run(rollout.log_replay_at(1.0), scn, data_config)
+    # At 1 it plans from the ego's own place on the log rather than from the log's time: the same scores to 0.1 point.
+    np.testing.assert_allclose(same["score"], log["score"], atol=1e-3)
+    assert np.all(slow["mean_speed"] < 0.9 * log["mean_speed"])  # it brakes from the logged speed first
     assert np.all(slow["progress"] < log["progress"])
-    assert cl.summarize(slow)["score"] < cl.summarize(log)["score"]
+    # It follows the expert's own path, so it stays on the road and hits no one where the log does not.
+    np.testing.assert_array_equal(slow["drivable"], log["drivable"])
+    np.testing.assert_array_equal(slow["no_collision"], log["no_collision"])
 
 
 def test_closed_loop_evaluation_adds_the_log_at_each_fraction(scenes, data_config):

@@ -7,9 +7,11 @@ is called once per planning step on the whole batch.
 
 A planner is a pure function ``planner(observation, strategy_id, rng) -> [B, P, F, 4]`` (x, y, cos, sin in the
 ego frame of the observation; agent 0 is the ego) closed over its parameters. ``observation`` holds the model's
-``scene.INPUT_KEYS`` plus ``log_future`` [B, F, 3] (F = ``data_config.future_len``: the expert's logged future
-in the same frame, for the log-replay baselines). The strategy id at step t is ``schedule[t]`` (a traced int
-array: changing it mid-episode needs no recompilation).
+``scene.INPUT_KEYS`` plus, for the log-replay baselines, the expert's log in the same frame: ``log_future``
+[B, F, 3] (F = ``data_config.future_len``: the logged poses of the next F steps) and ``log_poses`` [B, T + 2F, 3]
+(the logged poses from the first simulated step on, T = the steps the log holds after it, extended at the last
+logged velocity). The strategy id at step t is ``schedule[t]`` (a traced int array: changing it mid-episode needs
+no recompilation).
 """
 
 from __future__ import annotations
@@ -41,40 +43,48 @@ def log_replay_planner(obs, strategy_id, rng):
     return jnp.concatenate([f[..., :2], jnp.cos(f[..., 2:3]), jnp.sin(f[..., 2:3])], -1)[:, None]
 
 
-def log_replay_at(fraction: float) -> Planner:
-    """Baseline: the expert's logged path, driven at ``fraction`` of the expert's progress (1: log replay's path).
+def _project_origin(path):
+    """(fractional index, arc length) of the point of polyline ``path`` [L, 2] nearest to the origin (the ego)."""
+    start, segment = path[:-1], path[1:] - path[:-1]
+    squared = jnp.sum(segment * segment, -1)
+    along = jnp.clip(jnp.sum(-start * segment, -1) / jnp.maximum(squared, 1e-12), 0.0, 1.0)
+    nearest = jnp.argmin(jnp.sum((start + along[:, None] * segment) ** 2, -1))
+    length = jnp.concatenate([jnp.zeros(1), jnp.cumsum(jnp.sqrt(squared))])
+    return nearest + along[nearest], length[nearest] + along[nearest] * jnp.sqrt(squared[nearest]), length
 
-    Waypoint k is the point of the polyline [current position, logged future] at ``fraction`` times the arc length
-    up to the logged pose k: the plan keeps the log's route and scales its progress uniformly. Past the log's last
-    pose (``fraction`` > 1) the path goes straight on. It prices a speed change alone: what driving slower or faster
-    costs a planner that otherwise drives as the log does (the reproduction's Table 3 reference; BUILD_NOTES,
-    Results, session 17).
+
+def log_replay_at(fraction: float) -> Planner:
+    """Baseline: the expert's logged drive at ``fraction`` of its pace, from wherever the ego is (1: log replay).
+
+    The plan starts where the ego projects onto the logged path (``log_poses``, the log from the first simulated
+    step on) and waypoint k lies ``fraction`` times as far along that path as the expert drove in the k steps after
+    passing the same point. So the ego keeps the expert's path and its speed profile scaled by ``fraction``, and a
+    slower ego, lagging behind the log, still plans from its own position. It prices a speed change alone: what
+    driving slower or faster costs a planner that otherwise drives as the log does (the reproduction's Table 3
+    reference; BUILD_NOTES, Results, session 17). Past the log's end the path goes on at the last logged velocity.
 
     Raises:
         ValueError: ``fraction`` is not positive.
     """
     if not fraction > 0.0:
-        raise ValueError(f"log_replay_at: the fraction of the expert's progress must be positive, got {fraction}")
+        raise ValueError(f"log_replay_at: the fraction of the expert's pace must be positive, got {fraction}")
+
+    def one_scene(poses, horizon):
+        xy = poses[:, :2]
+        direction = jnp.stack([jnp.cos(poses[:, 2]), jnp.sin(poses[:, 2])], -1)
+        index, at, length = _project_origin(xy)
+        steps = jnp.arange(poses.shape[0], dtype=jnp.float32)
+        ahead = jnp.interp(index + jnp.arange(1, horizon + 1), steps, length) - at
+        targets = at + fraction * ahead
+        along = jax.vmap(lambda values: jnp.interp(targets, length, values), in_axes=1, out_axes=1)
+        heading = along(direction)
+        heading = heading / jnp.maximum(jnp.linalg.norm(heading, axis=-1, keepdims=True), 1e-6)
+        return jnp.concatenate([along(xy), heading], -1)
 
     def planner(obs, strategy_id, rng):
         del strategy_id, rng
-        poses = obs["log_future"]  # [B, F, 3]
-        path = jnp.concatenate([jnp.zeros_like(poses[:, :1]), poses], 1)
-        direction = jnp.concatenate([jnp.cos(path[..., 2:3]), jnp.sin(path[..., 2:3])], -1)
-        xy = path[..., :2]
-        tail = xy[:, -1] - xy[:, -2]
-        tail = tail / jnp.maximum(jnp.linalg.norm(tail, axis=-1, keepdims=True), 1e-6)
-        xy = jnp.concatenate([xy, xy[:, -1:] + 1e4 * tail[:, None]], 1)  # the straight continuation
-        direction = jnp.concatenate([direction, direction[:, -1:]], 1)
-        # Where the expert stands still two knots share a length; jnp.interp then takes the first one's value.
-        length = jnp.cumsum(jnp.linalg.norm(jnp.diff(xy, axis=1), axis=-1), 1)
-        length = jnp.concatenate([jnp.zeros_like(length[:, :1]), length], 1)
-        along = jax.vmap(lambda queries, knots, values: jax.vmap(
-            lambda column: jnp.interp(queries, knots, column), in_axes=-1, out_axes=-1)(values))
-        queries = fraction * length[:, 1:poses.shape[1] + 1]
-        waypoints, heading = along(queries, length, xy), along(queries, length, direction)
-        heading = heading / jnp.maximum(jnp.linalg.norm(heading, axis=-1, keepdims=True), 1e-6)
-        return jnp.concatenate([waypoints, heading], -1)[:, None]
+        horizon = obs["log_future"].shape[1]
+        return jax.vmap(lambda poses: one_scene(poses, horizon))(obs["log_poses"])[:, None]
 
     return planner
 
@@ -184,8 +194,10 @@ def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array,
         def replan(_):
             cur = jax.vmap(observation.ego_current_state)(ego.speed, ego.accel, ego.steering, ego.yaw_rate)
             obs = observe(scn, hist, hvalid, ego.pose, cur, t_log)
-            obs["log_future"] = jax.vmap(_log_future, in_axes=(0, 0, None, None))(
-                scn, ego.pose, t_log, horizon)
+            log = jax.vmap(_log_future, in_axes=(0, 0, None, None))
+            obs["log_future"] = log(scn, ego.pose, t_log, horizon)
+            # Unused by a planner that does not read it, so XLA drops it from the program.
+            obs["log_poses"] = log(scn, ego.pose, current - 1, scn["ego_state"].shape[1] - current + 2 * horizon)
             traj = planner(obs, schedule[t], jax.random.fold_in(rng, t))
             return jax.vmap(_plan_to_world)(traj[:, 0], ego.pose), t
 
