@@ -34,7 +34,7 @@ _INTERVAL = flags.DEFINE_integer("plan_interval", 1, "planner call interval in 0
 _BASELINES = flags.DEFINE_bool("baselines", True, "also score log replay and constant velocity")
 _SEED = flags.DEFINE_integer("seed", 0, "planner noise seed")
 _LOG_REPLAY_AT = flags.DEFINE_list(
-    "log_replay_fractions", [], "closed_loop: also the log's path driven at these fractions of the log's progress, "
+    "log_replay_fractions", [], "closed_loop: also the log's path driven at these fractions of the log's pace, "
     "e.g. 0.9,0.8 (what a speed change alone costs a planner that drives as the log does)")
 
 

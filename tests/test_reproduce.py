@@ -107,7 +107,7 @@ def test_results_json_has_the_three_tables(run):
     for design, points in results["table3"].items():
         assert cost[design]["speed_ratio"] == pytest.approx(points["2"]["avg_speed"] / points["0"]["avg_speed"])
         assert cost[design]["cost"] == pytest.approx(cost["log_replay"] - cost[design]["score"])
-    assert "the speed change alone costs the log replay" in results["orderings"][3]["detail"]
+    assert "the speed change alone costs the log's path" in results["orderings"][3]["detail"]
     meta = results["meta"]
     assert meta["profile"] == "full" and meta["table3_epoch_steps"] == 1 and meta["skipped_stages"] == []
     assert set(meta["stage_wall_s"]) == set(reproduce_run.STAGES)
@@ -149,8 +149,8 @@ def test_results_md_has_the_tables_beside_the_paper(run):
     assert "| explicit | 0 | " in text and "| 5.0160 | " in text
     cost = results["table3_speed_cost"]
     assert (f"scores {cost['explicit']['score']:.2f} (explicit, x{cost['explicit']['speed_ratio']:.3f}), "
-            f"{cost['implicit']['score']:.2f} (implicit, x{cost['implicit']['speed_ratio']:.3f}), against the log "
-            f"replay's {cost['log_replay']:.2f}.") in text
+            f"{cost['implicit']['score']:.2f} (implicit, x{cost['implicit']['speed_ratio']:.3f}), against "
+            f"{cost['log_replay']:.2f} at the log's own pace.") in text
     for check in results["orderings"]:
         noise = ", within noise" if check.get("within_noise") else ""
         verdict = ("holds" if check["holds"] else "does not hold") + noise

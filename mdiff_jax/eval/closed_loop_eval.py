@@ -117,7 +117,7 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
       batch, seed: scenarios per rollout batch; planner noise.
       paths: the scenarios' files (their stems are recorded).
       log: called as ``log(name, row)`` after each planner.
-      log_replay_fractions: also the log's path driven at these fractions of the log's progress
+      log_replay_fractions: also the log's path driven at these fractions of the log's pace
         (:func:`mdiff_jax.sim.rollout.log_replay_at`), each planning every step as the baselines do.
 
     Returns:

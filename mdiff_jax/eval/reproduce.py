@@ -132,7 +132,8 @@ def table3_speed_ratio(design_rows: dict) -> float:
 
 
 def speed_cost_summary(log_replay_at: dict, design_rows: dict) -> dict:
-    """Table 3's speed-change reference: ``{"log_replay": score, design: {"speed_ratio", "score", "cost"}}``.
+    """Table 3's speed-change reference: ``{"log_replay": score, design: {"speed_ratio", "score", "cost"}}``, where
+    ``"log_replay"`` is the log's path at its own pace (fraction 1), not the time-indexed log-replay baseline.
 
     ``log_replay_at`` holds the closed-loop rows of the log's path driven at 1 and at each design's speed ratio
     (:func:`mdiff_jax.eval.closed_loop_eval.evaluate_closed_loop`'s ``log_replay_at``, keyed by
@@ -209,7 +210,7 @@ def orderings(results: dict) -> list[dict]:
             score_claim["within_noise"] = bool(abs(margin) < noise)
         cost = results.get("table3_speed_cost", {})
         if all(d in cost for d in DESIGNS):
-            score_claim["detail"] += "; the speed change alone costs the log replay " + ", ".join(
+            score_claim["detail"] += "; the speed change alone costs the log's path " + ", ".join(
                 f"{cost[d]['cost']:.2f} ({d}, speed x{cost[d]['speed_ratio']:.3f})" for d in DESIGNS)
         out.append(score_claim)
     return out
@@ -264,8 +265,8 @@ def table3_markdown(table3: dict, speed_cost: dict | None = None) -> list[str]:
     if designs:
         priced = ", ".join(f"{speed_cost[d]['score']:.2f} ({d}, x{speed_cost[d]['speed_ratio']:.3f})" for d in designs)
         lines += ["", "The speed change alone, priced on the same scenarios: the log's path driven at each design's "
-                      f"last-to-first speed ratio scores {priced}, against the log replay's "
-                      f"{speed_cost['log_replay']:.2f}."]
+                      f"last-to-first speed ratio scores {priced}, against {speed_cost['log_replay']:.2f} at the "
+                      "log's own pace."]
     return lines
 
 

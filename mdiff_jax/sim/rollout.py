@@ -44,7 +44,8 @@ def log_replay_planner(obs, strategy_id, rng):
 
 
 def _project_origin(path):
-    """(fractional index, arc length) of the point of polyline ``path`` [L, 2] nearest to the origin (the ego)."""
+    """(fractional index, arc length) of the point of polyline ``path`` [L, 2] nearest to the origin (the ego), and
+    the arc length at each vertex."""
     start, segment = path[:-1], path[1:] - path[:-1]
     squared = jnp.sum(segment * segment, -1)
     along = jnp.clip(jnp.sum(-start * segment, -1) / jnp.maximum(squared, 1e-12), 0.0, 1.0)
@@ -54,12 +55,14 @@ def _project_origin(path):
 
 
 def log_replay_at(fraction: float) -> Planner:
-    """Baseline: the expert's logged drive at ``fraction`` of its pace, from wherever the ego is (1: log replay).
+    """Baseline: the expert's logged drive at ``fraction`` of its pace, from wherever the ego is.
 
     The plan starts where the ego projects onto the logged path (``log_poses``, the log from the first simulated
     step on) and waypoint k lies ``fraction`` times as far along that path as the expert drove in the k steps after
     passing the same point. So the ego keeps the expert's path and its speed profile scaled by ``fraction``, and a
-    slower ego, lagging behind the log, still plans from its own position. It prices a speed change alone: what
+    slower ego, lagging behind the log, still plans from its own position. At 1 and with the ego on the log it plans
+    the log's own future, but unlike log replay, which plans by the log's time, it never pulls a lagging ego ahead.
+    It prices a speed change alone: what
     driving slower or faster costs a planner that otherwise drives as the log does (the reproduction's Table 3
     reference; BUILD_NOTES, Results, session 17). Past the log's end the path goes on at the last logged velocity.
 
