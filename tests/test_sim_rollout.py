@@ -19,6 +19,8 @@ from mdiff_jax.eval import closed_loop as cl
 from mdiff_jax.eval import closed_loop_eval
 from mdiff_jax.sim import rollout, scenario
 
+import road_scenes
+
 ROOT = Path(__file__).resolve().parents[1]
 
 STEPS = 60
@@ -73,20 +75,47 @@ def test_scenario_validate_rejects_missing_keys(scenes):
         scenario.validate(bad)
 
 
-def test_log_replay_scores_high_and_constant_velocity_lower(scn, data_config):
-    _, log = run(rollout.log_replay_planner, scn, data_config)
-    _, cv = run(rollout.constant_velocity_planner, scn, data_config)
-    log_score, cv_score = cl.summarize(log)["score"], cl.summarize(cv)["score"]
-    assert log_score >= 90.0
-    assert cv_score < log_score - 20.0
-    assert log["drivable"].min() == 1.0 and log["no_collision"].min() == 1.0
+def _built_roads():
+    """A 15 s curve at speed, a straight road with a stop, and a junction turn, each driven exactly by its log."""
+    curve = road_scenes.road_scenario(road_scenes.arc_path([(400.0, 1 / 80)]), np.full(road_scenes.LOG_STEPS, 15.0))
+    t = np.arange(road_scenes.LOG_STEPS) * 0.1
+    stop = road_scenes.road_scenario(road_scenes.arc_path([(400.0, 0.0)]),
+                                     np.clip(12.0 - 2.0 * np.maximum(t - 8.0, 0.0), 0.0, None))
+    turn_path = road_scenes.arc_path([(60.0, 0.0), (12 * np.pi / 2, 1 / 12), (120.0, 0.0)])
+    turn = road_scenes.road_scenario(turn_path, 9.0 - 4.0 * np.exp(-((t - 8.5) / 2.5) ** 2), lane_length=10.0,
+                                     connectors=[(58.0, 80.0)],
+                                     junction=[(56.0, 4.0), (76.0, 4.0), (76.0, -16.0), (56.0, -16.0)])
+    return scenario.stack([curve, stop, turn])
+
+
+@pytest.mark.parametrize("reactive", [False, True])
+def test_log_replay_scores_as_a_perfect_driver_on_a_curve_a_stop_and_a_turn(data_config, reactive):
+    # 1/80 m at 15 m/s (2.8 m/s^2 lateral) for the whole horizon, 12 m/s braking at 2 m/s^2 to a stop, a left turn
+    # of radius 12 m at 5 m/s on 3.5 m lanes: the log never leaves its lane, so its replay must not either. Starting
+    # with straight wheels on the curve or with nuPlan's lateral weight, the replay left the road on the curve and
+    # the turn (score 0).
+    fn = rollout.make_rollout(rollout.log_replay_planner, data_config=data_config, current=road_scenes.CURRENT,
+                              num_steps=rollout.NUM_STEPS, reactive=reactive)
+    out = jax.device_get(cl.score_batch(fn(_built_roads(), jnp.zeros(rollout.NUM_STEPS, jnp.int32),
+                                            jax.random.key(0))))
+    assert np.all(out["score"] >= 0.9), out["score"]
+    np.testing.assert_array_equal(out["drivable"], 1.0)
+
+
+def test_constant_velocity_leaves_the_curve_and_the_turn(data_config):
+    fn = rollout.make_rollout(rollout.constant_velocity_planner, data_config=data_config,
+                              current=road_scenes.CURRENT, num_steps=rollout.NUM_STEPS)
+    out = jax.device_get(cl.score_batch(fn(_built_roads(), jnp.zeros(rollout.NUM_STEPS, jnp.int32),
+                                            jax.random.key(0))))
+    np.testing.assert_array_equal(out["drivable"], [0.0, 1.0, 0.0])  # straight ahead off the curve and the turn
 
 
 def _log_observation(poses, step=0, horizon=80):
     """What the log-replay planners read when the ego is at the logged pose of step ``step``: ``poses`` [B, L, 3] are
-    the logged poses from the first simulated step on, in the ego frame."""
+    the logged poses from the first simulated step on, in the ego frame; ``log_future`` holds step's own and the next
+    ``horizon``."""
     poses = jnp.asarray(poses, jnp.float32)
-    return {"log_poses": poses, "log_future": poses[:, step + 1:step + 1 + horizon]}
+    return {"log_poses": poses, "log_future": poses[:, step:step + 1 + horizon]}
 
 
 def test_log_replay_at_one_is_the_log_and_scales_the_pace_along_its_path():
@@ -99,7 +128,7 @@ def test_log_replay_at_one_is_the_log_and_scales_the_pace_along_its_path():
     obs = _log_observation(logs)
     np.testing.assert_allclose(rollout.log_replay_at(1.0)(obs, 0, None), rollout.log_replay_planner(obs, 0, None),
                                atol=1e-4)
-    k = np.arange(1, 81) * 0.1
+    k = np.arange(81) * 0.1  # waypoint 0 is the plan's pose now: the ego's place on the logged path
     # On the straight log at 10 m/s, at half and 1.2x the pace, and with the ego at the log's step 7, 1.3 m to the
     # side: the plan starts from the ego's own place on the path.
     for fraction, step in ((0.5, 0), (1.2, 0), (0.5, 7), (1.0, 7)):
@@ -107,7 +136,7 @@ def test_log_replay_at_one_is_the_log_and_scales_the_pace_along_its_path():
         in_ego_frame[1, :, :2] -= [10.0 * 0.1 * step, 1.3 if step else 0.0]
         plan = np.asarray(rollout.log_replay_at(fraction)(_log_observation(in_ego_frame, step), 0, None))[1, 0]
         np.testing.assert_allclose(plan[:, 0], fraction * 10.0 * k, atol=1e-3)
-        np.testing.assert_allclose(plan[:, 1:], np.broadcast_to([-1.3 if step else 0.0, 1.0, 0.0], (80, 3)),
+        np.testing.assert_allclose(plan[:, 1:], np.broadcast_to([-1.3 if step else 0.0, 1.0, 0.0], (81, 3)),
                                    atol=1e-5)
     # On the curve the plan stays on the logged path, at 0.7 of the logged speed, heading along it.
     plan = np.asarray(rollout.log_replay_at(0.7)(obs, 0, None))[0, 0]
@@ -128,8 +157,9 @@ def test_log_replay_at_a_lower_pace_drives_slower_on_the_logged_path(scn, data_c
     _, log = run(rollout.log_replay_planner, scn, data_config)
     _, slow = run(rollout.log_replay_at(0.7), scn, data_config)
     _, same = run(rollout.log_replay_at(1.0), scn, data_config)
-    # At 1 it plans from the ego's own place on the log rather than from the log's time: the same scores to 0.1 point.
-    np.testing.assert_allclose(same["score"], log["score"], atol=1e-3)
+    # At 1 it plans from the ego's own place on the log rather than from the log's time, so an ego that lags the log
+    # keeps its lag while log replay catches up (the tracker's along-track term): the same scores to 0.5 point.
+    np.testing.assert_allclose(same["score"], log["score"], atol=5e-3)
     assert np.all(slow["mean_speed"] < 0.9 * log["mean_speed"])  # it brakes from the logged speed first
     assert np.all(slow["progress"] < log["progress"])
     # It follows the expert's own path, so it stays on the road and hits no one where the log does not.
@@ -179,25 +209,49 @@ def test_plan_interval_half_second(scn, data_config):
     assert cl.summarize(out)["score"] >= 90.0
 
 
-def test_reactive_agents(scn, data_config):
-    current = int(scn["current_index"][0])
-    fn = rollout.make_rollout(rollout.log_replay_planner, data_config=data_config, current=current,
-                              num_steps=STEPS, reactive=True)
-    ep = jax.device_get(fn(scn, jnp.zeros(STEPS, jnp.int32), jax.random.key(0)))
-    kind = scn["agent_type"]
-    # Bicycles are dropped (§1); vehicles are IDM agents only if present at the start; every state finite.
-    assert not ep["agent_valid"][kind == 2].any()
-    assert np.isfinite(ep["agent_state"]).all()
-    vehicles = (kind == 0) & scn["agent_valid"][:, :, current]
-    np.testing.assert_array_equal(ep["agent_valid"][:, :, 0][vehicles], True)
-    # The IDM agents start at their logged positions and move no faster than they could accelerate (1 m/s^2).
-    start = scn["agent_state"][:, :, current, :2]
-    np.testing.assert_allclose(ep["agent_state"][:, :, 0, :2][vehicles], start[vehicles], atol=1e-4)
-    speed = np.linalg.norm(ep["agent_state"][..., 3:5], axis=-1)
-    assert (np.diff(speed, axis=-1)[vehicles[:, :, None].repeat(STEPS - 1, -1) & ep["agent_valid"][:, :, 1:]]
-            <= 0.1 + 1e-4).all()
-    out = jax.device_get(cl.score_batch(ep))
-    assert 0.0 <= cl.summarize(out)["score"] <= 100.0
+def _braking_planner(obs, strategy_id, rng):
+    """Brakes at 4 m/s^2 to a stop where it is."""
+    del strategy_id, rng
+    v = obs["ego_current_state"][:, 4:5]
+    t = jnp.arange(1, 81) * 0.1
+    x = jnp.where(t < v / 4.0, v * t - 2.0 * t ** 2, v ** 2 / 8.0)
+    z = jnp.zeros_like(x)
+    return jnp.stack([x, z, z + 1, z], -1)[:, None]
+
+
+def _follower_scene():
+    """12 m/s on a straight road with a car logged 14 m behind the ego at the same speed (box centres)."""
+    path = road_scenes.arc_path([(400.0, 0.0)])
+    speeds = np.full(road_scenes.LOG_STEPS, 12.0)
+    follower = road_scenes.car_following(path, speeds, -14.0 + 1.461, speeds)
+    return scenario.stack([road_scenes.road_scenario(path, speeds, agents=[follower])])
+
+
+def _overlaps_ego(ep):
+    corners = cl.geo.ego_corners(ep["ego_pose"][0])
+    st, size = ep["agent_state"][0, 0], ep["agent_size"][0, 0]
+    boxes = cl.geo.box_corners(st[:, 0], st[:, 1], st[:, 2], jnp.full(st.shape[0], size[0]),
+                               jnp.full(st.shape[0], size[1]))
+    return np.asarray(cl.geo.convex_overlap(corners, boxes))
+
+
+def test_reactive_agents_brake_behind_a_braking_ego_and_replay_their_log_otherwise(data_config):
+    scn = _follower_scene()
+    kw = dict(data_config=data_config, current=road_scenes.CURRENT, num_steps=80)
+    schedule, key = jnp.zeros(80, jnp.int32), jax.random.key(0)
+    run_with = lambda planner, reactive: jax.device_get(  # noqa: E731
+        rollout.make_rollout(planner, reactive=reactive, **kw)(scn, schedule, key))
+    # Non-reactive: the follower keeps its logged 12 m/s and drives into the stopped ego.
+    assert _overlaps_ego(run_with(_braking_planner, False)).any()
+    # Reactive: it brakes, stays clear of the ego and comes to rest behind it.
+    reactive = run_with(_braking_planner, True)
+    assert not _overlaps_ego(reactive).any()
+    speed = np.linalg.norm(reactive["agent_state"][0, 0, :, 3:5], axis=-1)
+    assert speed[-1] < 0.5 and np.all(np.diff(speed) <= 1e-4)
+    # Behind an ego that drives its log, the reactive follower replays its own log.
+    log = run_with(rollout.log_replay_planner, True)
+    logged = scn["agent_state"][0, 0, road_scenes.CURRENT:road_scenes.CURRENT + 80, :2]
+    np.testing.assert_allclose(log["agent_state"][0, 0, :, :2], logged, atol=0.05)
 
 
 def test_observation_matches_scene_tensors(scenes, scn, data_config):

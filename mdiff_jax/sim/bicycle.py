@@ -11,6 +11,8 @@ from mdiff_jax.sim.geometry import EGO_REAR_TO_CENTER, EGO_WHEELBASE, wrap_angle
 MAX_STEERING = jnp.pi / 3
 ACCEL_TIME_CONSTANT = 0.2
 STEERING_TIME_CONSTANT = 0.05
+LOG_DT = 0.1
+MIN_SPEED_FOR_STEERING = 0.2  # the reference's clip of the ego's steering input (reference_architecture.md §8)
 
 
 class EgoState(NamedTuple):
@@ -34,12 +36,25 @@ class EgoState(NamedTuple):
         return self.accel + EGO_REAR_TO_CENTER * (self.yaw_rate ** 2 + self.yaw_accel)
 
 
-def from_log(ego_row: jnp.ndarray) -> EgoState:
-    """§3 initial state from a logged row (x, y, heading, vx, vy, ax, ay): v = |(vx, vy)|, a = longitudinal accel."""
-    x, y, h, vx, vy, ax, ay = (ego_row[..., i] for i in range(7))
+def from_log(ego_rows: jnp.ndarray) -> EgoState:
+    """§3 initial state from three logged rows (x, y, heading, vx, vy, ax, ay) around the current step [..., 3, 7].
+
+    v = |(vx, vy)| and a = the longitudinal acceleration of the middle row. [dev] nuPlan starts with steering and yaw
+    rate 0; here the yaw rate is the log's centred heading difference and the steering the one that turns at it, as
+    the planner's ``ego_current_state`` reads them in training (below 0.2 m/s both are 0). A car that starts
+    mid-curve with straight wheels drifts up to 1 m off an arc before the tracker catches it (BUILD_NOTES, Closed
+    loop), and the log replay leaves the road on curves it never left.
+    """
+    row = ego_rows[..., 1, :]
+    x, y, h, vx, vy, ax, ay = (row[..., i] for i in range(7))
     accel = ax * jnp.cos(h) + ay * jnp.sin(h)
+    speed = jnp.hypot(vx, vy)
+    yaw_rate = wrap_angle(ego_rows[..., 2, 2] - ego_rows[..., 0, 2]) / (2 * LOG_DT)
+    moving = speed >= MIN_SPEED_FOR_STEERING
+    yaw_rate = jnp.where(moving, yaw_rate, 0.0)
+    steering = jnp.clip(jnp.arctan(yaw_rate * EGO_WHEELBASE / jnp.maximum(speed, 1e-6)), -MAX_STEERING, MAX_STEERING)
     z = jnp.zeros_like(x)
-    return EgoState(x, y, h, jnp.hypot(vx, vy), accel, z, z, z)
+    return EgoState(x, y, h, speed, accel, steering, speed * jnp.tan(steering) / EGO_WHEELBASE, z)
 
 
 def step(state: EgoState, accel_cmd, steer_rate_cmd, dt: float = 0.1) -> EgoState:

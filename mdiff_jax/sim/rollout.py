@@ -6,9 +6,12 @@ IDM seeing the ego at t). Scenario-level functions are ``vmap``ped over the batc
 is called once per planning step on the whole batch.
 
 A planner is a pure function ``planner(observation, strategy_id, rng) -> [B, P, F, 4]`` (x, y, cos, sin in the
-ego frame of the observation; agent 0 is the ego) closed over its parameters. ``observation`` holds the model's
-``scene.INPUT_KEYS`` plus, for the log-replay baselines, the expert's log in the same frame: ``log_future``
-[B, F, 3] (F = ``data_config.future_len``: the logged poses of the next F steps) and ``log_poses`` [B, T + 2F, 3]
+ego frame of the observation; agent 0 is the ego) closed over its parameters: the poses of the next F steps, the plan
+starting where the ego is. A planner that tracks a path of its own returns F + 1 poses, the first its pose now (log
+replay: the logged pose, so that the tracker steers back to the log, as nuPlan's ``LogFuturePlanner`` does).
+``observation`` holds the model's ``scene.INPUT_KEYS`` plus, for the log-replay baselines, the expert's log in the same
+frame: ``log_future`` [B, F + 1, 3] (F = ``data_config.future_len``: the logged poses of this step and the next F) and
+``log_poses`` [B, T + 2F, 3]
 (the logged poses from the first simulated step on, T = the steps the log holds after it, extended at the last
 logged velocity). The strategy id at step t is ``schedule[t]`` (a traced int array: changing it mid-episode needs
 no recompilation).
@@ -37,7 +40,7 @@ Planner = Callable[[Mapping, jax.Array, jax.Array], jax.Array]
 
 
 def log_replay_planner(obs, strategy_id, rng):
-    """Baseline: the expert's logged future as the plan (§13 'log replay', tracked by the LQR)."""
+    """Baseline: the expert's log from the current step on as the plan (§13 'log replay', tracked by the LQR)."""
     del strategy_id, rng
     f = obs["log_future"]
     return jnp.concatenate([f[..., :2], jnp.cos(f[..., 2:3]), jnp.sin(f[..., 2:3])], -1)[:, None]
@@ -59,7 +62,8 @@ def log_replay_at(fraction: float) -> Planner:
 
     The plan starts where the ego projects onto the logged path (``log_poses``, the log from the first simulated
     step on) and waypoint k lies ``fraction`` times as far along that path as the expert drove in the k steps after
-    passing the same point. So the ego keeps the expert's path and its speed profile scaled by ``fraction``, and a
+    passing the same point (waypoint 0 is that point itself, the plan's pose now). So the ego keeps the expert's path
+    and its speed profile scaled by ``fraction``, and a
     slower ego, lagging behind the log, still plans from its own position. At 1 and with the ego on the log it plans
     the log's own future, but unlike log replay, which plans by the log's time, it never pulls a lagging ego ahead.
     It prices a speed change alone: what
@@ -77,8 +81,8 @@ def log_replay_at(fraction: float) -> Planner:
         direction = jnp.stack([jnp.cos(poses[:, 2]), jnp.sin(poses[:, 2])], -1)
         index, at, length = _project_origin(xy)
         steps = jnp.arange(poses.shape[0], dtype=jnp.float32)
-        ahead = jnp.interp(index + jnp.arange(1, horizon + 1), steps, length) - at
-        targets = at + fraction * ahead
+        ahead = jnp.interp(index + jnp.arange(horizon + 1), steps, length) - at
+        targets = at + fraction * ahead  # the first is the ego's own place on the path: the tracker steers back to it
         along = jax.vmap(lambda values: jnp.interp(targets, length, values), in_axes=1, out_axes=1)
         heading = along(direction)
         heading = heading / jnp.maximum(jnp.linalg.norm(heading, axis=-1, keepdims=True), 1e-6)
@@ -86,7 +90,7 @@ def log_replay_at(fraction: float) -> Planner:
 
     def planner(obs, strategy_id, rng):
         del strategy_id, rng
-        horizon = obs["log_future"].shape[1]
+        horizon = obs["log_future"].shape[1] - 1
         return jax.vmap(lambda poses: one_scene(poses, horizon))(obs["log_poses"])[:, None]
 
     return planner
@@ -96,7 +100,7 @@ def constant_velocity_planner(obs, strategy_id, rng):
     """Baseline: straight ahead at the current speed."""
     del strategy_id, rng
     v = obs["ego_current_state"][:, 4]
-    t = jnp.arange(1, obs["log_future"].shape[1] + 1) * tracker.DT
+    t = jnp.arange(1, obs["log_future"].shape[1]) * tracker.DT
     x = v[:, None] * t[None]
     z = jnp.zeros_like(x)
     return jnp.stack([x, z, z + 1, z], -1)[:, None]
@@ -116,13 +120,19 @@ def model_planner(params, config) -> Planner:
 # Rollout.
 
 
-def _plan_to_world(traj, pose):
-    """Ego plan [F, 4] in the frame of ``pose`` -> [F + 1, 3] scenario-frame rear-axle poses, current pose first."""
+def _plan_to_world(traj, pose, horizon):
+    """Ego plan [F, 4] or [F + 1, 4] (module docstring) in the frame of ``pose`` -> [F + 1, 3] scenario-frame rear-axle
+    poses, the pose now first (the ego's own for an F-pose plan)."""
     c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
     x = pose[0] + c * traj[:, 0] - s * traj[:, 1]
     y = pose[1] + s * traj[:, 0] + c * traj[:, 1]
     h = geometry.wrap_angle(jnp.arctan2(traj[:, 3], traj[:, 2]) + pose[2])
-    return jnp.concatenate([pose[None], jnp.stack([x, y, h], -1)], 0)
+    poses = jnp.stack([x, y, h], -1)
+    if traj.shape[0] == horizon + 1:
+        return poses
+    if traj.shape[0] != horizon:
+        raise ValueError(f"a planner returns {horizon} or {horizon + 1} poses per plan, got {traj.shape[0]}")
+    return jnp.concatenate([pose[None], poses], 0)
 
 
 def _log_future(scn, pose, t_log, length):
@@ -160,7 +170,7 @@ def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array,
       reactive: CLS-R (IDM vehicles, replayed pedestrians / statics, bicycles dropped) instead of CLS-NR.
     """
     tl = data_config.time_len
-    ego0 = bicycle.from_log(scn["ego_state"][:, current])
+    ego0 = bicycle.from_log(scn["ego_state"][:, current - 1:current + 2])
     paths, idm_state = jax.vmap(functools.partial(idm.build_paths, current=current))(scn)
     kind = scn["agent_type"]
     open_loop = (kind == PEDESTRIAN) | (kind == STATIC)
@@ -198,11 +208,12 @@ def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array,
             cur = jax.vmap(observation.ego_current_state)(ego.speed, ego.accel, ego.steering, ego.yaw_rate)
             obs = observe(scn, hist, hvalid, ego.pose, cur, t_log)
             log = jax.vmap(_log_future, in_axes=(0, 0, None, None))
-            obs["log_future"] = log(scn, ego.pose, t_log, horizon)
+            obs["log_future"] = log(scn, ego.pose, t_log - 1, horizon + 1)
             # Unused by a planner that does not read it, so XLA drops it from the program.
             obs["log_poses"] = log(scn, ego.pose, current - 1, scn["ego_state"].shape[1] - current + 2 * horizon)
             traj = planner(obs, schedule[t], jax.random.fold_in(rng, t))
-            return jax.vmap(_plan_to_world)(traj[:, 0], ego.pose), t
+            to_world = jax.vmap(functools.partial(_plan_to_world, horizon=horizon))
+            return to_world(traj[:, 0], ego.pose), t
 
         plan, plan_t = jax.lax.cond(t % plan_interval == 0, replan, lambda _: (plan, plan_t), None)
         lat = jnp.where(t == 0, lat0, 0.0)
@@ -217,8 +228,10 @@ def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array,
             nxt, nxt_ok = agents_at(t_log + 1, istate)
             centre = geometry.ego_center(ego.pose)
             ego_size = jnp.array([geometry.EGO_WIDTH, geometry.EGO_LENGTH])
-            istate = jax.vmap(idm.step, in_axes=(0, 0, 0, 0, 0, None, 0, 0))(
-                paths, istate, scn["agent_size"], centre, ego.speed, ego_size, nxt, nxt_ok & open_loop)
+            logged = jax.lax.dynamic_index_in_dim(scn["ego_state"], t_log, axis=1, keepdims=False)
+            istate = jax.vmap(idm.step, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0, 0))(
+                paths, istate, scn["agent_size"], centre, ego.speed, ego_size, nxt, nxt_ok & open_loop,
+                geometry.ego_center(logged[:, :3]), jnp.hypot(logged[:, 3], logged[:, 4]))
         return (new_ego, istate, hist, hvalid, plan, plan_t), record
 
     init = (ego0, idm_state, hist0, hvalid0, plan0, jnp.int32(0))

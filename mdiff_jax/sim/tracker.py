@@ -13,7 +13,9 @@ from mdiff_jax.sim.geometry import EGO_WHEELBASE, wrap_angle
 DT = 0.1
 Q_LONGITUDINAL = 10.0
 R_LONGITUDINAL = 1.0
-Q_LATERAL = (1.0, 10.0, 0.0)
+# [dev] nuPlan weighs the lateral error 1: its tracker then leaves a 90-degree junction turn at 4.5 m/s 0.6 m off the
+# path and swings 0.9 m past it after a tight turn, off a 3.3 m lane. 20 halves that (BUILD_NOTES, Closed loop).
+Q_LATERAL = (20.0, 10.0, 0.0)
 R_LATERAL = 1.0
 HORIZON = 10
 JERK_PENALTY = 1e-4
@@ -21,6 +23,10 @@ CURVATURE_RATE_PENALTY = 1e-2
 INITIAL_CURVATURE_PENALTY = 1e-10
 STOPPING_GAIN = 0.5
 STOPPING_VELOCITY = 0.2
+# [dev] 1/s: the speed reference is lowered by this times how far the ego is ahead of the plan's pose now (raised if
+# behind). nuPlan's tracker has no such term: a plan that starts where the ego is (every learned planner) gives 0, but
+# the logged pose does not, and without it the log replay overshoots the log's stops by 1.5 m into the car ahead.
+ALONG_TRACK_GAIN = 1.0
 
 
 def _integrator(m: int, dt: float) -> jnp.ndarray:
@@ -57,7 +63,8 @@ def curvature_profile(plan: jnp.ndarray, speeds: jnp.ndarray, dt: float = DT) ->
 
 
 def lqr_command(plan: jnp.ndarray, pose: jnp.ndarray, speed, steering, dt: float = DT):
-    """§4.4 - §4.8: (acceleration command, steering-rate command) tracking ``plan`` from the current state.
+    """§4.4 - §4.8: (acceleration command, steering-rate command) tracking ``plan`` from the current state, with the
+    two [dev] departures above (``Q_LATERAL``, ``ALONG_TRACK_GAIN``).
 
     Args:
       plan: [M + 1, 3] rear-axle poses at t_now + k dt (M > HORIZON).
@@ -70,9 +77,12 @@ def lqr_command(plan: jnp.ndarray, pose: jnp.ndarray, speed, steering, dt: float
     ref = plan[0]
     dx, dy = pose[0] - ref[0], pose[1] - ref[1]
     e_lat = -dx * jnp.sin(ref[2]) + dy * jnp.cos(ref[2])
+    e_lon = dx * jnp.cos(ref[2]) + dy * jnp.sin(ref[2])
     x0 = jnp.stack([e_lat, wrap_angle(pose[2] - ref[2]), steering])
 
     stopping = (v_ref <= STOPPING_VELOCITY) & (speed <= STOPPING_VELOCITY)
+    # Never backwards to make up a lead, unless the plan itself reverses.
+    v_ref = jnp.maximum(v_ref - ALONG_TRACK_GAIN * e_lon, jnp.minimum(v_ref, 0.0))
     accel = (Q_LONGITUDINAL / (Q_LONGITUDINAL + R_LONGITUDINAL)) * (v_ref - speed)  # B = HORIZON * dt = 1
     speeds = speed + accel * jnp.arange(HORIZON) * dt
 

@@ -59,6 +59,7 @@ EMERGENCY_JERK = 25.0  # ... and when it asks for 2 m/s^2 more than that
 LATERAL_MARGIN = 0.25  # m of extra lateral clearance for counting another road user as being in one's lane
 MIN_LANE_CHANGE_LENGTH = 20.0  # m of station: lane changes are never sharper than ~17 degrees ...
 MIN_FORCED_LANE_CHANGE_LENGTH = 8.0  # ... except when a lane ends or the route needs another lane (>= 1.5 lengths)
+LANE_END_STOP_MARGIN = 4.0  # m short of its lane's end where a driver waits for a gap to merge
 MIN_LANE_CHANGE_TIME = 1.5  # s: a change shorter than this at the current speed waits (the driver slows first)
 ANNOUNCE_DISTANCE = 30.0  # m before a forced lane change's deadline from which the driver claims the next lane
 MIN_OVERTAKE_SPEED = 4.0  # m/s: below this, drivers only change lanes when they must
@@ -879,8 +880,10 @@ def simulate(packed: dict, num_steps: int) -> dict:
         lane_ends = current_end < exit_station - 0.5
         wrong_slot = (exit_slot >= 0) & (slot != exit_slot)
         deadline = np.minimum(np.where(lane_ends, current_end, np.inf), np.where(wrong_slot, exit_station, np.inf))
-        # A driver in the wrong lane stops well before the section's end, so a short change still fits before it.
-        stop_margin = np.where(lane_ends, 1.0, min_forced_length + 6.0)
+        # A driver in the wrong lane stops well before the section's end, so a short change still fits before it;
+        # one whose lane ends waits 4 m short of the end: at 1 m its corners swept within 0.1 m of the end's corner
+        # as it pulled out, and a replay of its log tracked within 0.3 m left the road there.
+        stop_margin = np.where(lane_ends, LANE_END_STOP_MARGIN, min_forced_length + 6.0)
         gap_deadline = np.where(~lc_active, deadline - station - front - stop_margin, np.inf)
         left_slot_end = g.scene(slot_end, np.maximum(slot_index - 1, 0))
         end_direction = np.where((slot > 0) & (left_slot_end > current_end), -1, 1)
