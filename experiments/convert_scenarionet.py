@@ -17,9 +17,8 @@ from pathlib import Path
 
 from absl import app, flags, logging
 
-from mdiff_jax.config import data_config
 from mdiff_jax.data import scenarionet
-from mdiff_jax.training.run_dir import load_config_file
+from mdiff_jax.training.run_dir import data_layout
 
 _SRC = flags.DEFINE_list("src", None, "ScenarioNet .pkl files or directories of them (comma-separated)")
 _OUT = flags.DEFINE_string("out", None, "output directory for the npz scenes")
@@ -36,17 +35,11 @@ _CONFIG = flags.DEFINE_string("config", None, "experiment config file whose data
 _COMPRESS = flags.DEFINE_bool("compress", True, "deflate the npz members")
 
 
-def _data_config():
-    if _CONFIG.value is None:
-        return data_config()
-    return load_config_file(_CONFIG.value).data
-
-
 def main(argv):
     del argv
     if not _SRC.value or not _OUT.value:
         raise app.UsageError("--src and --out are required")
-    cfg = _data_config()
+    cfg = data_layout(_CONFIG.value)
     files = scenarionet.source_files(_SRC.value)
     if not files:
         raise app.UsageError(f"no .pkl files in {_SRC.value}")

@@ -1,12 +1,14 @@
 """Evaluation program. ``--mode=closed_loop``: nuPlan-style closed-loop scores (closed_loop_metrics.md §2 - §9) of
-every strategy head plus the log-replay and constant-velocity baselines (:mod:`mdiff_jax.eval.closed_loop_eval`),
-and with ``--log_replay_fractions`` the log's path driven slower or faster.
+every strategy head plus the log-replay, constant-velocity and rule-based (PDM-Closed style) baselines
+(:mod:`mdiff_jax.eval.closed_loop_eval`), and with ``--log_replay_fractions`` the log's path driven slower or faster.
+FILE.md holds the table, the log-replay scenarios below 80 with the metric that failed, and the failure breakdown by
+scenario kind (:mod:`mdiff_jax.eval.failures`); FILE_worst.png the three worst rollouts of each planner.
 
     python -m experiments.evaluate --mode=closed_loop --agents=nonreactive --workdir=/tmp/tiny \
         --data=/tmp/simdata --out=/tmp/eval/cls_nr.json --num=16
 
 Without a trained model, ``--random_init_config=experiments/configs/tiny.py`` plans with freshly initialised
-parameters (a smoke test of the pipeline, not a score). Writes FILE.json and a Markdown table FILE.md.
+parameters (a smoke test of the pipeline, not a score). Writes FILE.json, FILE.md and FILE_worst.png.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from pathlib import Path
 
 from absl import app, flags, logging
 
-from mdiff_jax.eval import closed_loop_eval
+from mdiff_jax.eval import closed_loop_eval, failures, figures
 from mdiff_jax.training.run_dir import load_model
 
 _MODE = flags.DEFINE_enum("mode", "closed_loop", ["closed_loop", "open_loop"],
@@ -24,6 +26,7 @@ _MODE = flags.DEFINE_enum("mode", "closed_loop", ["closed_loop", "open_loop"],
 _AGENTS = flags.DEFINE_enum("agents", "nonreactive", ["nonreactive", "reactive"], "CLS-NR or CLS-R agents")
 _WORKDIR = flags.DEFINE_string("workdir", None, "pre-training workdir (config.json + checkpoints/)")
 _RANDOM_INIT = flags.DEFINE_string("random_init_config", None, "config file: plan with random parameters instead")
+_STEP = flags.DEFINE_integer("step", None, "the workdir's checkpoint at this step (default: the latest)")
 _DATA = flags.DEFINE_string("data", None, "directory of scene npz files with sim_* keys")
 _OUT = flags.DEFINE_string("out", None, "output JSON file (a Markdown table is written beside it)")
 _NUM = flags.DEFINE_integer("num", None, "number of scenarios (default: all)")
@@ -54,21 +57,27 @@ def closed_loop_main():
     if not _DATA.value or not _OUT.value:
         raise app.UsageError("--data and --out are required")
     fractions = _fractions()
-    config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value)
+    config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value, step=_STEP.value)
     scenarios, paths = closed_loop_eval.load_scenarios(_DATA.value, _NUM.value)
     try:
         num_steps = closed_loop_eval.resolve_num_steps(scenarios, _STEPS.value)
     except ValueError as e:
         raise app.UsageError(f"--{e}") from None
+    worst = {}
     result = closed_loop_eval.evaluate_closed_loop(
         config, params, scenarios, reactive=_AGENTS.value == "reactive", num_steps=num_steps,
         plan_interval=_INTERVAL.value, batch=_BATCH.value, seed=_SEED.value, baselines=_BASELINES.value, paths=paths,
-        log=lambda name, row: logging.info("%s: %s", name, row), log_replay_fractions=fractions)
+        log=lambda name, row: logging.info("%s: %s", name, row), log_replay_fractions=fractions,
+        tags=failures.tags_of_files(paths, num_steps), worst=worst)
     out = Path(_OUT.value)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
-    out.with_suffix(".md").write_text(closed_loop_eval.markdown_table(result))
-    print(closed_loop_eval.markdown_table(result))
+    report = closed_loop_eval.markdown_report(result)
+    out.with_suffix(".md").write_text(report)
+    figure = out.with_name(out.stem + "_worst.png")
+    figures.save_worst_rollouts(worst, result["scenarios"], result["per_scenario_gates"], figure)
+    print(report)
+    logging.info("wrote %s, %s and %s", out, out.with_suffix(".md"), figure)
 
 
 def open_loop_main():

@@ -1,6 +1,6 @@
 """Writes a synthetic dataset: scenes in the Diffusion Planner npz format plus ``sim_*`` / ``meta_*`` records.
 
-    python -m experiments.make_synthetic --out=/tmp/synthetic --num=10000 --seed=0
+    python -m experiments.make_synthetic --out=/tmp/synthetic --num=10000 --seed=0 [--config=experiments/configs/tiny.py]
 
 Files: ``OUT/scene_000000.npz`` ... and ``OUT/summary.json`` (counts by style, road type, manoeuvre, density).
 Scene i depends only on (seed, i): ``--num`` can grow later without changing the scenes already written.
@@ -14,8 +14,8 @@ import time
 
 from absl import app, flags, logging
 
-from mdiff_jax.config import data_config
 from mdiff_jax.data.synthetic import drivers, generator, roads
+from mdiff_jax.training.run_dir import data_layout
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("out", None, "Output folder.", required=True)
@@ -27,6 +27,8 @@ flags.DEFINE_integer("batch_size", generator.BATCH_SIZE, "Scenes simulated toget
 flags.DEFINE_bool("compress", True, "Deflate the npz members (level 1: about 4x smaller files for ~3 ms per scene).")
 flags.DEFINE_enum("road_type", None, [t.name.lower() for t in roads.RoadType], "Only this road type (default: mixture).")
 flags.DEFINE_enum("style", None, list(drivers.STYLE_NAMES), "Only this ego driving style (default: mixture).")
+flags.DEFINE_string("config", None, "Experiment config file whose data sizes (slot counts) to write (default: the "
+                    "reference sizes of mdiff_jax.config.data_config).")
 
 
 class _Progress:
@@ -54,7 +56,7 @@ def main(argv):
         FLAGS.out,
         FLAGS.num,
         FLAGS.seed,
-        data_config(),
+        data_layout(FLAGS.config),
         num_workers=FLAGS.workers,
         compress=FLAGS.compress,
         batch_size=FLAGS.batch_size,

@@ -17,7 +17,9 @@ AGENT_SLOTS = 40  # more rows than the planner's 32 neighbour and 5 static slots
 
 
 def arc_path(segments, step: float = 0.25) -> np.ndarray:
-    """A dense polyline [N, 3] (x, y, heading) from the origin along ``segments`` of (length m, curvature 1/m)."""
+    """A dense polyline [N, 3] (x, y, heading) from the origin along ``segments`` of (length m, curvature 1/m).
+    Keep a curve's road (with 40 m before and 60 m after the path) shorter than its circle: a road that comes
+    round to itself has lanes on top of each other."""
     kappa = np.concatenate([np.full(int(round(length / step)), k) for length, k in segments])
     heading = np.concatenate([[0.0], np.cumsum(kappa * step)])
     xy = np.concatenate([[[0.0, 0.0]], np.cumsum(step * np.stack([np.cos(heading[:-1]), np.sin(heading[:-1])], -1), 0)])

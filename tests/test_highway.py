@@ -47,7 +47,7 @@ def test_missing_extra_raises_a_clear_import_error(monkeypatch):
 
 
 def test_mdiff_jax_does_not_import_highway_env():
-    code = ("import sys, mdiff_jax, mdiff_jax.planner, mdiff_jax.sim.rollout, mdiff_jax.eval.closed_loop; "
+    code = ("import sys, mdiff_jax, mdiff_jax.planner, mdiff_jax.sim.rollout, mdiff_jax.sim.metrics; "
             "assert 'highway_env' not in sys.modules and 'gymnasium' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
 

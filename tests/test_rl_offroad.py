@@ -11,7 +11,7 @@ import pytest
 
 from mdiff_jax.config import data_config
 from mdiff_jax.data.synthetic import generate_scenes, roads
-from mdiff_jax.eval import closed_loop
+from mdiff_jax.sim import metrics
 from mdiff_jax.eval.open_loop import expert_trajectory
 from mdiff_jax.rl import rewards
 
@@ -89,7 +89,7 @@ def _per_step(plans, scene, sim):
               "lane_valid": m["sim_lane_valid"], "lane_centerline": m["sim_lane_centerline"],
               "lane_successors": m["sim_lane_successors"], "intersection_polygon": m["sim_intersection_polygon"],
               "intersection_valid": m["sim_intersection_valid"]}
-        return closed_loop.map_context(ep).far_corner
+        return metrics.map_context(ep).far_corner
 
     near = jnp.linalg.norm(plans[..., :2], axis=-1) < 60.0  # well inside the 100 m crop
     return one, jax.vmap(far)(plans, sim), near

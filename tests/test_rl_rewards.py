@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mdiff_jax.eval import closed_loop
+from mdiff_jax.sim import metrics
 from mdiff_jax.rl import config as rl_config
 from mdiff_jax.rl import rewards
 from mdiff_jax.sim import geometry
@@ -138,7 +138,7 @@ def test_off_road_fraction():
 
 def test_off_road_tolerance_is_the_closed_loop_one():
     # A corner counts as off road from DRIVABLE_TOLERANCE (0.3 m) outside every lane, as in the closed-loop metric.
-    assert S.drivable_margin == geometry.DRIVABLE_TOLERANCE == closed_loop.DRIVABLE_TOLERANCE
+    assert S.drivable_margin == geometry.DRIVABLE_TOLERANCE == metrics.DRIVABLE_TOLERANCE
     s = with_spare_lane_row(scene())
     edge = 3.5 + 1.75 - 0.5 * S.ego_width  # box centre y at which the left corners touch the left lane's edge
     assert terms(straight_plan(10.0, y=edge + 0.25), s)["off_road"][0] == 0.0

@@ -6,7 +6,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from mdiff_jax.eval import closed_loop as cl
+from mdiff_jax.sim import metrics as cl
 from mdiff_jax.sim import geometry as geo
 
 T = 40

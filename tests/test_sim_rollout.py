@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from mdiff_jax.config import data_config as make_data_config
 from mdiff_jax.data.synthetic import generate_scenes
-from mdiff_jax.eval import closed_loop as cl
+from mdiff_jax.sim import metrics as cl
 from mdiff_jax.eval import closed_loop_eval
 from mdiff_jax.sim import rollout, scenario
 
@@ -77,14 +77,14 @@ def test_scenario_validate_rejects_missing_keys(scenes):
 
 def _built_roads():
     """A 15 s curve at speed, a straight road with a stop, and a junction turn, each driven exactly by its log."""
-    curve = road_scenes.road_scenario(road_scenes.arc_path([(400.0, 1 / 80)]), np.full(road_scenes.LOG_STEPS, 15.0))
+    curve = road_scenes.road_scenario(road_scenes.arc_path([(280.0, 1 / 80)]), np.full(road_scenes.LOG_STEPS, 15.0))
     t = np.arange(road_scenes.LOG_STEPS) * 0.1
     stop = road_scenes.road_scenario(road_scenes.arc_path([(400.0, 0.0)]),
                                      np.clip(12.0 - 2.0 * np.maximum(t - 8.0, 0.0), 0.0, None))
     turn_path = road_scenes.arc_path([(60.0, 0.0), (12 * np.pi / 2, 1 / 12), (120.0, 0.0)])
     turn = road_scenes.road_scenario(turn_path, 9.0 - 4.0 * np.exp(-((t - 8.5) / 2.5) ** 2), lane_length=10.0,
                                      connectors=[(58.0, 80.0)],
-                                     junction=[(56.0, 4.0), (76.0, 4.0), (76.0, -16.0), (56.0, -16.0)])
+                                     junction=[(56.0, -4.0), (76.0, -4.0), (76.0, 16.0), (56.0, 16.0)])
     return scenario.stack([curve, stop, turn])
 
 

@@ -1,7 +1,7 @@
 """Closed-loop evaluation of every strategy head and the baselines on a scenario set (the paper's Table 2).
 
 Each planner drives every scenario (:func:`mdiff_jax.sim.rollout.make_rollout`: log-replay or IDM agents) and each
-episode is scored with the nuPlan metrics (:mod:`mdiff_jax.eval.closed_loop`). :func:`evaluate_closed_loop` returns
+episode is scored with the nuPlan metrics (:mod:`mdiff_jax.sim.metrics`). :func:`evaluate_closed_loop` returns
 one row per head plus the ``log_replay`` and ``constant_velocity`` baselines; :func:`markdown_table` renders it.
 Used by ``experiments.evaluate --mode=closed_loop`` and ``experiments.reproduce``.
 """
@@ -16,11 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from mdiff_jax.config_cache import by_config
-from mdiff_jax.eval import closed_loop
-from mdiff_jax.sim import rollout, scenario
+from mdiff_jax.eval import failures
+from mdiff_jax.sim import metrics, pdm, rollout, scenario
 
 COLUMNS = ("score", "no_collision", "drivable", "direction", "progress", "ttc", "speed_limit", "comfort", "mean_speed")
-BASELINES = (("log_replay", rollout.log_replay_planner), ("constant_velocity", rollout.constant_velocity_planner))
+BASELINES = (("log_replay", rollout.log_replay_planner), ("constant_velocity", rollout.constant_velocity_planner),
+             ("pdm_closed", pdm.pdm_closed_planner))
+LOG_REPLAY_FAILURE = 0.8  # log-replay scenarios scoring below this are listed with the metric that failed
 
 
 def load_scenarios(source, num: int | None = None) -> tuple[list[dict], list[str]]:
@@ -72,30 +74,52 @@ def model_rollout(config, *, current: int, num_steps: int, plan_interval: int, r
     return jax.jit(fn)
 
 
+EPISODE_FIGURE_KEYS = ("ego_pose", "ego_speed", "ego_accel_lon", "ego_accel_lat", "ego_accel_rear", "valid",
+                       "agent_state", "agent_valid", "agent_size", "agent_type", "expert_pose")
+
+
+def _keep_worst(worst: list, ep, scores, start: int, count: int, keep: int) -> list:
+    """``worst`` [(score, scenario index, episode)] updated with a batch's ``count`` scenarios, the ``keep`` lowest."""
+    host = None
+    for i in np.argsort(scores[:count], kind="stable")[:keep]:
+        if len(worst) < keep or scores[i] < worst[-1][0]:
+            host = host if host is not None else {k: np.asarray(ep[k]) for k in EPISODE_FIGURE_KEYS + tuple(
+                k for k in ep if k.startswith("lane_") or k.startswith("intersection_"))}
+            worst.append((float(scores[i]), start + int(i), {k: v[i] for k, v in host.items()}))
+            worst.sort(key=lambda w: (w[0], w[1]))
+            del worst[keep:]
+    return worst
+
+
 def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive=False, num_steps=rollout.NUM_STEPS,
-                     plan_interval=1, batch=16, seed=0, rollout_fn=None):
+                     plan_interval=1, batch=16, seed=0, rollout_fn=None, keep_worst: int = 0):
     """Rolls ``planner`` out on every scenario (in batches, the last one padded) and scores it.
 
     ``rollout_fn``: the planner's jitted rollout for these settings (``rollout.make_rollout``), to score several
     heads with one compilation (the strategy id is traced); built here when None.
 
     Returns:
-      (summary over scenarios, per-scenario metric arrays).
+      (summary over scenarios, per-scenario metric arrays), and with ``keep_worst`` > 0 a third item: the episodes of
+      the ``keep_worst`` lowest-scoring scenarios, ``[(score, scenario index, episode)]`` lowest first.
     """
     current = int(scenarios[0]["current_index"])
     fn = rollout_fn or rollout.make_rollout(planner, data_config=data_config, current=current, num_steps=num_steps,
                                             plan_interval=plan_interval, reactive=reactive)
     schedule = jnp.full((num_steps,), strategy_id, jnp.int32)
-    per = []
+    per, worst = [], []
     for start in range(0, len(scenarios), batch):
         chunk = scenarios[start:start + batch]
         n = len(chunk)
         chunk = chunk + [chunk[-1]] * (batch - n) if len(scenarios) > batch else chunk
         ep = fn(scenario.stack(chunk), schedule, jax.random.key(seed + start))
-        res = jax.device_get(closed_loop.score_batch(ep))
+        res = jax.device_get(metrics.score_batch(ep))
         per.append({k: np.asarray(v)[:n] for k, v in res.items()})
+        if keep_worst:
+            worst = _keep_worst(worst, ep, per[-1]["score"], start, n, keep_worst)
     per_scenario = {k: np.concatenate([p[k] for p in per]) for k in per[0]}
-    return closed_loop.summarize(per_scenario), per_scenario
+    if keep_worst:
+        return metrics.summarize(per_scenario), per_scenario, worst
+    return metrics.summarize(per_scenario), per_scenario
 
 
 def log_replay_at_name(fraction: float) -> str:
@@ -105,7 +129,8 @@ def log_replay_at_name(fraction: float) -> str:
 
 def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, num_steps: int | None = None,
                          plan_interval: int = 1, batch: int = 16, seed: int = 0, baselines: bool = True,
-                         strategies=None, paths=(), log=None, log_replay_fractions=()) -> dict:
+                         strategies=None, paths=(), log=None, log_replay_fractions=(), tags=None,
+                         worst: dict | None = None) -> dict:
     """Table 2 on ``scenarios``: the score and its components for each head and (``baselines``) the baselines.
 
     Args:
@@ -119,12 +144,16 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
       log: called as ``log(name, row)`` after each planner.
       log_replay_fractions: also the log's path driven at these fractions of the log's pace
         (:func:`mdiff_jax.sim.rollout.log_replay_at`), each planning every step as the baselines do.
+      tags: each scenario's kinds (:func:`mdiff_jax.eval.failures.scenario_tags`): adds the ``breakdown``.
+      worst: a dict to receive each planner's three lowest-scoring episodes (``evaluate_planner``'s third item).
 
     Returns:
       ``{"num_scenarios", "agents", "plan_interval", "num_steps", "scenarios", "strategies": {head: row},
-      "log_replay": row, "constant_velocity": row, "log_replay_at": {log_replay_at_name(fraction): row},
-      "per_scenario_score": {name: [score x 100]}}`` with rows of :data:`COLUMNS` (``log_replay_at`` only with
-      fractions; its per-scenario scores are named ``log_replay_at_<fraction>``).
+      "log_replay": row, "constant_velocity": row, "pdm_closed": row, "log_replay_at": {fraction name: row},
+      "per_scenario_score": {name: [score x 100]}, "per_scenario_gates": {name: {gate: [0 / 1]}},
+      "log_replay_failures": [...], "breakdown": {...}}`` with rows of :data:`COLUMNS` (``log_replay_at`` only with
+      fractions, its per-scenario scores named ``log_replay_at_<fraction>``; ``log_replay_failures``
+      (:func:`mdiff_jax.eval.failures.below`) with the baselines; ``breakdown`` with ``tags``).
     """
     from mdiff_jax.model import network
 
@@ -145,9 +174,14 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
     runs += [(name, planner, 0, 1, None) for name, planner in (BASELINES if baselines else ())]
     at = {f"log_replay_at_{log_replay_at_name(f)}": rollout.log_replay_at(float(f)) for f in log_replay_fractions}
     runs += [(name, planner, 0, 1, None) for name, planner in at.items()]
+    names_of = [Path(p).stem for p in paths] or [str(i) for i in range(len(scenarios))]
+    gates = {}
     for name, planner, strategy_id, interval, fn in runs:
-        summary, per = evaluate_planner(planner, scenarios, strategy_id=strategy_id, plan_interval=interval,
-                                        rollout_fn=fn, **common)
+        summary, per, *kept = evaluate_planner(planner, scenarios, strategy_id=strategy_id, plan_interval=interval,
+                                               rollout_fn=fn, keep_worst=3 if worst is not None else 0, **common)
+        if worst is not None:
+            worst[name] = kept[0]
+        gates[name] = {k: per[k] for k in ("score",) + tuple(failures.GATES)}
         row = keep(summary)
         if name in names:
             result["strategies"][name] = row
@@ -156,9 +190,30 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
         else:
             result[name] = row
         result["per_scenario_score"][name] = [round(100.0 * float(v), 3) for v in per["score"]]
+        if name == "log_replay":
+            result["log_replay_failures"] = failures.below(per, names_of, LOG_REPLAY_FAILURE)
         if log is not None:
             log(name, row)
+    result["per_scenario_gates"] = {name: {g: [float(v) for v in per[g]] for g in failures.GATES}
+                                    for name, per in gates.items()}
+    if tags is not None:
+        result["breakdown"] = failures.breakdown(gates, tags)
     return result
+
+
+def markdown_report(result: dict) -> str:
+    """:func:`markdown_table`, then the log-replay scenarios below 80 with the metric that failed, then the
+    failure breakdown by scenario kind (where the result has them)."""
+    parts = [markdown_table(result)]
+    if "log_replay_failures" in result:
+        rows = result["log_replay_failures"]
+        lines = [f"Log replay below {100 * LOG_REPLAY_FAILURE:.0f}: {len(rows)} of {result['num_scenarios']} "
+                 "scenarios" + (":" if rows else ".")]
+        lines += [f"- {r['scenario']}: {r['score']:.1f} ({', '.join(r['failed'])})" for r in rows]
+        parts.append("\n".join(lines) + "\n")
+    if "breakdown" in result:
+        parts.append(failures.breakdown_markdown(result["breakdown"]))
+    return "\n".join(parts)
 
 
 def markdown_table(result: dict) -> str:

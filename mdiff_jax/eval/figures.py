@@ -272,7 +272,7 @@ def simulate(config, params, scene: Mapping[str, np.ndarray], strategy: str | No
       num_steps: simulated 0.1 s steps (at most the log's length after the current step, minus one).
 
     Returns:
-      The episode (``mdiff_jax.eval.closed_loop`` layout) without the batch axis, numpy.
+      The episode (``mdiff_jax.sim.metrics`` layout) without the batch axis, numpy.
 
     Raises:
       mdiff_jax.sim.scenario.ScenarioError: a missing ``sim_*`` key (named). ValueError: unknown head or too many steps.
@@ -345,6 +345,40 @@ def save_rollout_filmstrip(scene, episode, path, frames: int = 6, radius: float 
     fig.suptitle(title, fontsize=10)
     _rollout_legend(fig)
     fig.tight_layout(rect=(0, 0.06, 1, 0.97))
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _episode_map(episode: Mapping[str, np.ndarray]) -> dict:
+    """The ``sim_*`` map keys :func:`draw_rollout_frame` draws, from an episode's lane and junction tables."""
+    return {"sim_" + k: v for k, v in episode.items() if k.startswith("lane_") or k.startswith("intersection_")}
+
+
+def save_worst_rollouts(worst: Mapping[str, list], names, per_scenario_gates: Mapping[str, Mapping], path,
+                        radius: float = 30.0) -> None:
+    """Each planner's lowest-scoring rollouts, one row per planner: the frame of the first at-fault collision or
+    off-road corner (:func:`mdiff_jax.eval.failures.failure_step`), the driven path and the logged one.
+
+    Args:
+      worst: ``{planner: [(score, scenario index, episode)]}`` (``closed_loop_eval.evaluate_closed_loop``'s).
+      names: the scenarios' names; per_scenario_gates: the result's ``per_scenario_gates``.
+    """
+    from mdiff_jax.eval import failures
+
+    rows = [(name, entries) for name, entries in worst.items() if entries]
+    cols = max((len(entries) for _, entries in rows), default=1)
+    fig, axes = plt.subplots(max(len(rows), 1), cols, figsize=(3.3 * cols, 3.5 * max(len(rows), 1) + 0.6), dpi=100,
+                             squeeze=False)
+    for r, (name, entries) in enumerate(rows):
+        for c, (score, index, episode) in enumerate(entries):
+            gates = failures.failing_gates(per_scenario_gates[name], index) or ["no gate"]
+            step = failures.failure_step(episode)
+            title = f"{name}: {names[index]}\n{100 * score:.0f}, {', '.join(gates)}, t = {0.1 * step:.1f} s"
+            draw_rollout_frame(_episode_map(episode), episode, step, axes[r, c], radius=radius, title=title)
+        for c in range(len(entries), cols):
+            axes[r, c].axis("off")
+    _rollout_legend(fig, ncol=4)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path)
     plt.close(fig)
 

@@ -43,7 +43,7 @@ polyline (``lanes`` channels 0, 1; segments between consecutive non-padding poin
 half-width on its side: ``|left-centre offset|`` (channels 4, 5) or ``|right-centre offset|`` (channels 6, 7),
 interpolated along the segment, plus ``drivable_margin`` (default: the closed-loop drivable-area tolerance
 ``mdiff_jax.sim.geometry.DRIVABLE_TOLERANCE``, 0.3 m, so a corner counts as off road when it is at least that far
-outside every lane, as in ``mdiff_jax.eval.closed_loop.drivable_area_compliance``). Scenes without lanes give
+outside every lane, as in ``mdiff_jax.sim.metrics.drivable_area_compliance``). Scenes without lanes give
 ``off_road`` invalid (fill 0).
 
 *Map coverage*: the ``lanes`` of a scene are a crop (the lanes within ``map_radius`` = 100 m of the ego, nearest

@@ -13,7 +13,8 @@ replay: the logged pose, so that the tracker steers back to the log, as nuPlan's
 frame: ``log_future`` [B, F + 1, 3] (F = ``data_config.future_len``: the logged poses of this step and the next F) and
 ``log_poses`` [B, T + 2F, 3]
 (the logged poses from the first simulated step on, T = the steps the log holds after it, extended at the last
-logged velocity). The strategy id at step t is ``schedule[t]`` (a traced int array: changing it mid-episode needs
+logged velocity), and for the rule-based planner the route's centre line ``route_path`` [B, N, 3]
+(:func:`mdiff_jax.sim.route.route_path`). The strategy id at step t is ``schedule[t]`` (a traced int array: changing it mid-episode needs
 no recompilation).
 """
 
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mdiff_jax.data.scene import INPUT_KEYS
-from mdiff_jax.sim import bicycle, geometry, idm, observation, tracker
+from mdiff_jax.sim import bicycle, geometry, idm, observation, route, tracker
 
 NUM_STEPS = 149  # §2: T = N - 1 history samples for N = 150 iterations
 PEDESTRIAN, BICYCLE, STATIC = 1, 2, 3
@@ -147,6 +148,11 @@ def _log_future(scn, pose, t_log, length):
     return jnp.concatenate([xy, geometry.wrap_angle(rows[:, 2] - pose[2])[:, None]], -1)
 
 
+def _path_in_frame(path, pose):
+    """Poses [N, 3] (x, y, heading) in the frame of the rear-axle ``pose``."""
+    return jnp.concatenate([observation.to_frame(path[:, :2], pose), geometry.wrap_angle(path[:, 2:] - pose[2])], -1)
+
+
 def _track(plan, offset, state: bicycle.EgoState, interval):
     padded = jnp.concatenate([plan, jnp.repeat(plan[-1:], interval, 0)], 0)
     window = jax.lax.dynamic_slice_in_dim(padded, offset, plan.shape[0], 0)
@@ -156,7 +162,7 @@ def _track(plan, offset, state: bicycle.EgoState, interval):
 
 def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array, *, data_config, current: int,
             num_steps: int = NUM_STEPS, plan_interval: int = 1, reactive: bool = False) -> dict:
-    """Simulates a batch of scenarios (§2, §7) and returns the metric episodes (``eval.closed_loop`` layout).
+    """Simulates a batch of scenarios (§2, §7) and returns the metric episodes (``sim.metrics`` layout).
 
     Args:
       planner: see the module docstring.
@@ -172,6 +178,7 @@ def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array,
     tl = data_config.time_len
     ego0 = bicycle.from_log(scn["ego_state"][:, current - 1:current + 2])
     paths, idm_state = jax.vmap(functools.partial(idm.build_paths, current=current))(scn)
+    route_path = jax.vmap(route.route_path)(scn, ego0.pose)
     kind = scn["agent_type"]
     open_loop = (kind == PEDESTRIAN) | (kind == STATIC)
 
@@ -209,8 +216,9 @@ def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array,
             obs = observe(scn, hist, hvalid, ego.pose, cur, t_log)
             log = jax.vmap(_log_future, in_axes=(0, 0, None, None))
             obs["log_future"] = log(scn, ego.pose, t_log - 1, horizon + 1)
-            # Unused by a planner that does not read it, so XLA drops it from the program.
+            # Unused by a planner that does not read them, so XLA drops them from the program.
             obs["log_poses"] = log(scn, ego.pose, current - 1, scn["ego_state"].shape[1] - current + 2 * horizon)
+            obs["route_path"] = jax.vmap(_path_in_frame)(route_path, ego.pose)
             traj = planner(obs, schedule[t], jax.random.fold_in(rng, t))
             to_world = jax.vmap(functools.partial(_plan_to_world, horizon=horizon))
             return to_world(traj[:, 0], ego.pose), t

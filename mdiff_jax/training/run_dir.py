@@ -146,7 +146,15 @@ def load_config_file(path) -> ml_collections.ConfigDict:
     return module.get_config()
 
 
-def load_model(workdir=None, random_init_config=None, strategies=None):
+def data_layout(config_file=None) -> ml_collections.ConfigDict:
+    """The ``data`` block of an experiment config file, or the reference layout (``mdiff_jax.config.data_config``)
+    without one: what programs that write scene files size them by."""
+    from mdiff_jax.config import data_config
+
+    return data_config() if config_file is None else load_config_file(config_file).data
+
+
+def load_model(workdir=None, random_init_config=None, strategies=None, step: int | None = None):
     """``(config, params)`` for the evaluation programs: a run directory's EMA parameters, or random weights for a
     config file (``--random_init_config``: a smoke test without a trained model).
 
@@ -158,6 +166,7 @@ def load_model(workdir=None, random_init_config=None, strategies=None):
         random_init_config: a config file with ``get_config()``.
         strategies: head names replacing the config's (random weights only), e.g. to compare heads of a
             single-head pre-training config.
+        step: the workdir's checkpoint at this step (default: the latest).
 
     Raises:
         ValueError: unless exactly one source is given, or ``strategies`` with a workdir.
@@ -170,7 +179,7 @@ def load_model(workdir=None, random_init_config=None, strategies=None):
             raise ValueError("head names can only be chosen for random weights (--random_init_config)")
         if not Path(workdir, CONFIG_FILE).is_file():
             raise FileNotFoundError(f"{workdir}: not a run directory (no {CONFIG_FILE})")
-        return load_params(workdir)
+        return load_params(workdir, step=step)
     from mdiff_jax.model import network
 
     config = load_config_file(random_init_config)

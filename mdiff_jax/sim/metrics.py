@@ -38,7 +38,9 @@ from mdiff_jax.sim import geometry as geo
 
 STOPPED_SPEED = 0.05  # §8.1
 TTC_STOPPED_SPEED = 5e-3  # §8.5
-TTC_STEPS = 29
+# nuPlan projects 29 steps (2.9 s), but the metric only asks whether the time to collision exceeds 0.95 s, which the
+# first 9 decide: projecting further changes no score and costs three times as much.
+TTC_STEPS = 9
 TTC_DT = 0.1
 TTC_THRESHOLD = 0.95
 DRIVABLE_TOLERANCE = geo.DRIVABLE_TOLERANCE  # §8.2 (shared with the off-road reward)
@@ -251,8 +253,8 @@ def ego_progress(ep: Mapping) -> tuple[Metric, Metric]:
 
 
 def time_to_collision(ep: Mapping, ctx: MapContext, col: Collisions) -> Metric:
-    """§8.5: constant-velocity projection of the ego centre box and every relevant track, k = 1..29 steps of 0.1 s;
-    1 iff TTC > 0.95 s at every sample (an at-fault collision sets TTC = 0)."""
+    """§8.5: constant-velocity projection of the ego centre box and every relevant track, k = 1..TTC_STEPS steps of
+    0.1 s; 1 iff TTC > 0.95 s at every sample (an at-fault collision sets TTC = 0)."""
     centre = geo.ego_center(ep["ego_pose"])  # (T, 3)
     speed = ep["ego_speed"]
     k = jnp.arange(1, TTC_STEPS + 1) * TTC_DT  # (K,)
