@@ -1,4 +1,5 @@
-"""Head-only optimisation with optax: the mask, exact freezing, optimizer state, and the naive-masking failure.
+"""Head-only optimisation with optax.masked: the masks, exact freezing, optimizer state, and each pitfall of
+mdiff_jax.rl.masking's docstring as a wrong-then-right pair.
 
 Runs on the real parameter tree of a tiny model (hidden 32, depth 1) with synthetic gradients; the GRPO step's own
 freezing is tested in test_rl_grpo.py.
@@ -56,16 +57,16 @@ def bits(x):
     return np.asarray(x).view(np.uint32)
 
 
-def test_head_mask_is_python_bools_on_the_head_subtree(params):
-    mask = flat(masking.head_mask(params, STRATEGY))
-    assert set(mask) == set(flat(params))
-    assert all(type(m) is bool for m in mask.values())
-    assert all(m == is_head(path) for path, m in mask.items())
-    assert sum(mask.values()) == len(flat(params["decoder"]["heads"][STRATEGY]))
+def test_masks_are_python_bools_on_the_head_and_its_complement(params):
+    train, frozen = (flat(m) for m in masking.freeze_masks(params, STRATEGY))
+    assert set(train) == set(frozen) == set(flat(params))
+    assert all(type(m) is bool for m in train.values())
+    assert all(train[path] == is_head(path) and frozen[path] != train[path] for path in train)
+    assert sum(train.values()) == len(flat(params["decoder"]["heads"][STRATEGY]))
     # Abstract trees work too (checkpoint restore targets), and an unknown head is named.
     assert masking.head_mask(network.abstract_params(CFG), STRATEGY) == masking.head_mask(params, STRATEGY)
     with pytest.raises(ValueError, match="sporty"):
-        masking.head_mask(params, "sporty")
+        masking.freeze_masks(params, "sporty")
 
 
 def _run(tx, params, steps=3, apply=optax.apply_updates):
@@ -78,67 +79,112 @@ def _run(tx, params, steps=3, apply=optax.apply_updates):
     return params, updates, state
 
 
-def test_head_optimizer_updates_only_the_head(params):
-    inner = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(0.1, weight_decay=0.5))
-    tx = masking.make_head_optimizer(inner, params, STRATEGY)
-    apply = jax.jit(lambda p, u: masking.apply_head_updates(p, u, STRATEGY))
-    new, updates, _ = _run(tx, params, apply=apply)
-    for path, u in flat(updates).items():
-        if not is_head(path):
-            assert np.all(np.asarray(u) == 0.0), path  # exactly zero updates (set_to_zero)
+def _trunk_leaf(params):
+    return ("decoder", "trunk") + next(p for p in flat(params["decoder"]["trunk"]))
+
+
+def _head_apply(params):
+    train = masking.head_mask(params, STRATEGY)
+    return jax.jit(lambda p, u: masking.apply_updates(p, u, train))
+
+
+def test_masked_alone_passes_the_raw_gradient_to_frozen_leaves_and_set_to_zero_stops_it(params):
+    mask = masking.head_mask(params, STRATEGY)
+    path = _trunk_leaf(params)
+    # Wrong: optax.masked(adamw, mask) alone. Unmasked leaves get the incoming gradient as their update, untouched,
+    # and apply_updates adds it: p <- p + g every step.
+    alone = optax.masked(optax.adamw(0.1, weight_decay=0.5), mask)
+    updates, _ = jax.jit(alone.update)(constant_grads(params), alone.init(params), params)
+    assert np.array_equal(np.asarray(flat(updates)[path]), np.full(flat(params)[path].shape, 0.5, np.float32))
+    moved = flat(_run(alone, params)[0])
+    np.testing.assert_allclose(moved[path], flat(params)[path] + 3 * 0.5, rtol=1e-6)
+    # Right: chained with optax.masked(set_to_zero(), complement), the frozen updates are exactly zero.
+    tx = masking.head_optimizer(optax.adamw(0.1, weight_decay=0.5), params, STRATEGY)
+    new, updates, _ = _run(tx, params, apply=_head_apply(params))
+    for leaf_path, u in flat(updates).items():
+        assert is_head(leaf_path) or np.all(np.asarray(u) == 0.0), leaf_path
     before, after = flat(params), flat(new)
-    for path in before:
-        if is_head(path):
-            assert not np.array_equal(before[path], after[path]), path
+    for leaf_path in before:
+        if is_head(leaf_path):
+            assert not np.array_equal(before[leaf_path], after[leaf_path]), leaf_path
         else:
-            assert np.array_equal(bits(before[path]), bits(after[path])), path  # bitwise, -0.0 included
+            assert np.array_equal(bits(before[leaf_path]), bits(after[leaf_path])), leaf_path  # bitwise, -0.0 too
 
 
-def test_frozen_leaves_hold_no_optimizer_state(params):
-    tx = masking.make_head_optimizer(optax.adamw(1e-3), params, STRATEGY)
+def test_zeroing_gradients_before_adamw_still_decays_and_keeps_momentum_and_masking_adamw_does_not(params):
+    mask = masking.head_mask(params, STRATEGY)
+    frozen = jax.tree.map(lambda m: not m, mask)
+    path = _trunk_leaf(params)
+    before = flat(params)[path]
+    # Wrong: frozen gradients zeroed first, AdamW over the whole tree: decoupled weight decay reads the parameters.
+    zero_first = optax.chain(optax.masked(optax.set_to_zero(), frozen), optax.adamw(0.1, weight_decay=0.5))
+    assert not np.allclose(flat(_run(zero_first, params)[0])[path], before)
+    # Wrong: moments from earlier training keep moving a leaf once its gradient is zeroed.
+    adam = optax.adamw(0.1)
+    trained, _, state = _run(adam, params, steps=2)
+    zeros = jax.tree.map(jnp.zeros_like, params)
+    updates, _ = adam.update(zeros, state, trained)
+    assert np.any(np.asarray(flat(updates)[path]) != 0.0)
+    # Right: inside optax.masked, AdamW never sees a frozen leaf: no decay, no moments.
+    tx = masking.head_optimizer(optax.adamw(0.1, weight_decay=0.5), params, STRATEGY)
+    np.testing.assert_array_equal(flat(_run(tx, params, apply=_head_apply(params))[0])[path], before)
+
+
+def test_optimizer_state_exists_for_the_head_only(params):
+    tx = masking.head_optimizer(optax.adamw(1e-3), params, STRATEGY)
     state = tx.init(params)
     head_size = network.count_params(params["decoder"]["heads"][STRATEGY])
+    full_size = network.count_params(params)
     arrays = masking.opt_state_arrays(state)
-    # Adam mu and nu for the head only, plus scalar step counters.
-    assert sum(int(a.size) for a in arrays if a.ndim > 0) == 2 * head_size
-    adam = state.inner_states[masking.TRAIN].inner_state[0]
-    for path, leaf in flat(adam.mu).items():
-        assert isinstance(leaf, optax.MaskedNode) != is_head(path), path
-    assert not jax.tree.leaves(state.inner_states[masking.FREEZE].inner_state)  # set_to_zero: empty state
+    # Adam mu and nu for the head only (plus scalar step counters): 2 x head, not 2 x the whole tree.
+    assert sum(int(a.size) for a in arrays if a.ndim > 0) == 2 * head_size < full_size
+    masked_adam = state[0].inner_state[0]
+    for leaf_path, leaf in flat(masked_adam.mu).items():
+        assert isinstance(leaf, optax.MaskedNode) != is_head(leaf_path), leaf_path
+    assert not jax.tree.leaves(state[1].inner_state)  # set_to_zero: empty state
+    plain = sum(int(a.size) for a in masking.opt_state_arrays(optax.adamw(1e-3).init(params)) if a.ndim > 0)
+    assert plain == 2 * full_size
 
 
-def test_clipping_and_weight_decay_see_only_the_head(params):
-    tx = masking.make_head_optimizer(optax.chain(optax.clip_by_global_norm(1e-3), optax.sgd(1.0)), params, STRATEGY)
+def test_clipping_counts_the_head_only_inside_the_mask(params):
+    frozen = jax.tree.map(lambda m: not m, masking.head_mask(params, STRATEGY))
+    # Wrong: clipping the whole tree counts the frozen gradients and shrinks the head's step.
+    whole = optax.chain(optax.clip_by_global_norm(1e-3), optax.sgd(1.0), optax.masked(optax.set_to_zero(), frozen))
+    _, updates, _ = _run(whole, params, steps=1)
+    assert optax.tree.norm(updates) < 0.5e-3
+    # Right: clipping inside the head's mask.
+    tx = masking.head_optimizer(optax.chain(optax.clip_by_global_norm(1e-3), optax.sgd(1.0)), params, STRATEGY)
     _, updates, _ = _run(tx, params, steps=1)
-    np.testing.assert_allclose(optax.tree.norm(updates), 1e-3, rtol=1e-5)  # not shrunk by frozen gradients
+    np.testing.assert_allclose(optax.tree.norm(updates), 1e-3, rtol=1e-5)
 
 
-def test_naive_masked_adamw_moves_frozen_leaves(params):
-    """optax.masked(adamw, mask) alone: unmasked leaves receive the raw incoming gradient as their update."""
+def test_a_mask_must_be_static_bools_of_the_params_structure(params):
     mask = masking.head_mask(params, STRATEGY)
-    tx = optax.masked(optax.adamw(0.1, weight_decay=0.5), mask)
     grads = constant_grads(params)
-    updates, state = jax.jit(tx.update)(grads, tx.init(params), params)
-    for path, u in flat(updates).items():
-        if not is_head(path):
-            assert np.array_equal(np.asarray(u), np.asarray(flat(grads)[path])), path  # passed through untouched
-    new, _, _ = _run(tx, params, steps=3)
-    before, after = flat(params), flat(new)
-    path = ("decoder", "trunk") + next(p for p in flat(params["decoder"]["trunk"]))
-    np.testing.assert_allclose(after[path], before[path] + 3 * 0.5, rtol=1e-6)  # p <- p + g every step
+    # Wrong: a mask missing a key is a tree-structure error.
+    short = {k: v for k, v in mask.items() if k != "encoder"}
+    tx = optax.masked(optax.sgd(1.0), short)
+    with pytest.raises(ValueError):
+        tx.update(grads, tx.init(params), params)
+    # Wrong: a traced bool leaf cannot decide, under jit, which leaves to transform.
+    def traced(flag):
+        m = jax.tree.map(lambda leaf: flag if leaf else False, mask)
+        t = optax.masked(optax.sgd(1.0), m)
+        return t.update(grads, t.init(params), params)[0]
+    with pytest.raises(jax.errors.TracerBoolConversionError):
+        jax.jit(traced)(jnp.array(True))
+    # Right: the masks of freeze_masks, Python bools of the same structure.
+    tx = masking.head_optimizer(optax.sgd(1.0), params, STRATEGY)
+    assert jax.tree.structure(tx.update(grads, tx.init(params), params)[0]) == jax.tree.structure(params)
 
-    # Zeroing frozen gradients BEFORE adamw still decays the frozen leaves (decoupled decay reads params).
-    zero_first = optax.chain(optax.masked(optax.set_to_zero(), jax.tree.map(lambda m: not m, mask)),
-                             optax.adamw(0.1, weight_decay=0.5))
-    decayed = flat(_run(zero_first, params, steps=3)[0])
-    assert not np.allclose(decayed[path], before[path])
 
-
-def test_exact_zero_update_is_not_bitwise_identity():
-    """-0.0 + 0.0 == +0.0: why apply_head_updates never touches frozen leaves."""
-    p = {"w": jnp.array([-0.0])}
-    moved = optax.apply_updates(p, {"w": jnp.zeros(1)})
-    assert bits(moved["w"])[0] != bits(p["w"])[0]
+def test_a_zero_update_is_not_a_bitwise_no_op_and_apply_updates_skips_frozen_leaves():
+    """-0.0 + 0.0 == +0.0: why masking.apply_updates never adds to frozen leaves."""
+    p = {"w": jnp.array([-0.0]), "h": jnp.array([1.0])}
+    zero = {"w": jnp.zeros(1), "h": jnp.full(1, 0.5)}
+    assert bits(optax.apply_updates(p, zero)["w"])[0] != bits(p["w"])[0]
+    applied = masking.apply_updates(p, zero, {"w": False, "h": True})
+    assert applied["w"] is p["w"] and float(applied["h"][0]) == 1.5
 
 
 def test_gradient_wrt_head_only_skips_backbone_parameter_gradients(params):

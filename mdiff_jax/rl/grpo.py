@@ -26,11 +26,12 @@ One jitted step per batch of B scenes (``make_grpo_step(config, strategy)``):
      token's trunk output and the loss only re-applies heads to it (no trunk work in the loss at all). KL to the
      reference is ||mu_theta - mu_ref||^2 / (2 sigma^2) per step.
 
-5. Clipped objective L = -mean min(rho A, clip(rho, 1 - eps, 1 + eps) A) + beta KL (Eq. 9-10), differentiated
-   w.r.t. the head subtree ONLY (``jax.grad`` of a function of the head; encoder, trunk and the other heads are
-   closed over under ``stop_gradient``), so no backbone parameter gradient is ever built.
-6. ``masking.make_head_optimizer`` update (head-only clip + AdamW, exact zeros elsewhere, no state for frozen
-   leaves), applied to the head subtree only; EMA of the head after every step. The old head is synchronised by
+5. Clipped objective L = -mean min(rho A, clip(rho, 1 - eps, 1 + eps) A) + beta KL (Eq. 9-10), a function of the
+   head that ``jax.grad`` differentiates w.r.t. the whole parameter tree: it reads only the head from it (encoder,
+   trunk and the other heads run from the closed-over pre-trained parameters), so the gradient is zero off the head
+   and no backbone parameter gradient is ever built.
+6. ``masking.head_optimizer`` update (``optax.masked`` clip + AdamW on the head, ``optax.masked`` set_to_zero on the
+   rest, no state for frozen leaves), applied to the head's leaves only; EMA of the head after every step. The old head is synchronised by
    :func:`sync_old_policy`, which the training loop calls after each epoch (Algorithm 2's last line).
 
 State: ``{'params', 'ema_params', 'opt_state', 'old_head', 'ref_head', 'step', 'rng'}`` (a dict pytree; every leaf
@@ -316,14 +317,14 @@ def make_group_sampler(config) -> Callable:
 
 
 def make_grpo_optimizer(config, params, strategy: str) -> optax.GradientTransformation:
-    """Head-only clip + AdamW or SGD (``config.grpo.optimizer``) inside :func:`masking.make_head_optimizer`."""
+    """Clip + AdamW or SGD (``config.grpo.optimizer``) on head ``strategy`` only (:func:`masking.head_optimizer`)."""
     g = config.grpo
     if g.optimizer == "adamw":
         step = optax.adamw(float(g.learning_rate), weight_decay=float(g.weight_decay))
     else:
         step = optax.chain(optax.add_decayed_weights(float(g.weight_decay)), optax.sgd(float(g.learning_rate)))
     inner = optax.chain(optax.clip_by_global_norm(float(g.grad_clip_norm)), step)
-    return masking.make_head_optimizer(inner, params, strategy)
+    return masking.head_optimizer(inner, params, strategy)
 
 
 def _copy(tree):
@@ -503,6 +504,7 @@ def make_grpo_step(config, strategy: str) -> Callable:
     network.strategy_index(config, strategy)
     reward_fn = rewards.make_reward_fn(g.rewards, strategy)
     tx = make_grpo_optimizer(config, network.abstract_params(config), strategy)
+    train_mask = masking.head_mask(network.abstract_params(config), strategy)
     rollout = _make_rollout(config)
     per_step = str(g.ratio) == "per_step"
     ema_decay = float(g.ema_decay)
@@ -528,12 +530,12 @@ def make_grpo_step(config, strategy: str) -> Callable:
             loss_fn = _per_step_loss(config, old, adv, state["old_head"], state["ref_head"])
         else:
             loss_fn = _trajectory_gaussian_loss(config, rollout, sampler, old, keys, adv, state["ref_head"])
-        head = masking.get_head(params, strategy)
-        (loss, aux), head_grads = jax.value_and_grad(loss_fn, has_aux=True)(head)
-
-        grads = masking.embed_head(params, strategy, head_grads)
+        # The losses read only the head from their argument (the trunk runs from the sampler's parameters), so
+        # this is the head's gradient with zeros elsewhere: no backbone weight gradient is ever built.
+        (loss, aux), grads = jax.value_and_grad(lambda p: loss_fn(masking.get_head(p, strategy)), has_aux=True)(params)
+        head_grads = masking.get_head(grads, strategy)
         updates, opt_state = tx.update(grads, state["opt_state"], params)
-        new_params = masking.apply_head_updates(params, updates, strategy)
+        new_params = masking.apply_updates(params, updates, train_mask)
         new_head = masking.get_head(new_params, strategy)
         ema_head = optax.incremental_update(new_head, masking.get_head(state["ema_params"], strategy),
                                             1.0 - ema_decay)

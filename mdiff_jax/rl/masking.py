@@ -1,32 +1,35 @@
-"""Updating ONE strategy head with optax while the backbone and the other heads stay bit-for-bit frozen.
+"""Updating ONE strategy head with ``optax.masked`` while the backbone and the other heads stay bit-for-bit still.
 
-Paper §3.4: during GRPO only ``params['decoder']['heads'][strategy]`` is trained. The tree layout makes that a
-subtree, so every mask here is a tree of *Python bools* built from key paths before ``jit``.
+Paper §3.4: during GRPO only ``params['decoder']['heads'][strategy]`` is trained. Every head is a subtree of its
+own, so the two masks below are trees of Python bools built from key paths (:func:`freeze_masks`), and one
+optimizer does the freezing (:func:`head_optimizer`):
 
-Pitfalls (reproduced in ``tests/test_rl_masking.py``):
+    optax.chain(optax.masked(inner, train_mask), optax.masked(optax.set_to_zero(), frozen_mask))
 
-1. ``optax.masked(adamw, mask)`` alone does NOT freeze: leaves where the mask is False get the incoming update
-   passed through untouched, i.e. the raw gradient, and ``apply_updates`` then adds it (p <- p + g, a gradient
-   *ascent* step of size 1 on every "frozen" leaf).
-2. Zeroing frozen gradients before ``adamw`` is not enough: decoupled weight decay reads the parameters, and Adam
-   moments accumulated earlier keep moving a leaf after its gradient becomes zero.
-3. ``clip_by_global_norm`` over the whole tree counts the frozen gradients, shrinks the head's step, and forces XLA
-   to compute the backbone's parameter gradients; log the head's gradient norm only.
-4. Masks must be static Python bools with the params' exact container structure (a traced ``jnp.bool_`` raises
-   ``TracerBoolConversionError``; a dict mask over a ``FrozenDict`` is a structure error).
-5. Exactly zero updates are not quite bitwise identity: ``-0.0 + 0.0 == +0.0``. Frozen leaves should not go
-   through ``apply_updates`` at all.
+The pitfalls a reader comes for, each reproduced as a wrong-then-right pair in ``tests/test_rl_masking.py``:
 
-What to do (:func:`make_head_optimizer`): partition the tree into {'train': the head, 'freeze': the rest} with
-``optax.multi_transform``; the train partition runs the inner transformation (clip + adamw) on the head only, so
-clipping, weight decay and Adam state see only the head, and the freeze partition is ``optax.set_to_zero()``
-(EXACTLY zero updates, no state). Frozen leaves hold ``optax.MaskedNode`` in the inner state. Then
-:func:`apply_head_updates` adds the updates to the head subtree only and returns every other leaf as the same array,
-and the gradient itself is taken w.r.t. the head subtree only (``jax.grad`` of a function of the head, the rest
-closed over), so the backbone's parameter backward pass is never built (``mdiff_jax.rl.grpo``).
+1. ``optax.masked(inner, train_mask)`` alone does NOT freeze. Where the mask is False it passes the incoming update
+   through untouched, i.e. the raw gradient, and ``apply_updates`` adds it: p <- p + g on every "frozen" leaf, a
+   gradient ascent step of size 1. Hence the second ``masked``, which sets exactly those updates to zero.
+2. Freezing by zeroing the frozen gradients first and then running AdamW over the whole tree is not enough:
+   decoupled weight decay reads the parameters, not the gradients, and Adam moments accumulated before keep moving
+   a leaf whose gradient is now zero. Inside ``masked(inner, train_mask)`` AdamW never sees a frozen leaf: no decay,
+   no moments (its state holds ``optax.MaskedNode`` there; optimizer memory is the head's alone).
+3. ``clip_by_global_norm`` over the whole tree counts the frozen gradients and shrinks the head's step, and a
+   whole-tree gradient norm in the logs makes XLA compute the backbone's parameter gradients. Clipping sits inside
+   ``inner``, so it sees the head only; log the head's norm.
+4. A mask must be static Python bools with exactly the params' container structure: a traced ``jnp.bool_`` leaf
+   raises ``TracerBoolConversionError`` under ``jit``, and a mask missing a key or built over another container type
+   is a tree-structure error.
+5. A zero update is not quite a bitwise no-op: ``-0.0 + 0.0 == +0.0``. :func:`apply_updates` therefore adds the
+   updates to the trainable leaves only and returns every frozen leaf as the same array.
 
-The optimizer state layout depends on ``strategy`` (where the MaskedNodes sit): build a checkpoint restore target
-from ``make_head_optimizer(tx, abstract_params, strategy).init(abstract_params)``.
+The gradient: GRPO's losses read the head from ``params`` and run the trunk from the (closed-over) pre-trained
+parameters, so ``jax.grad`` of ``loss(get_head(params))`` w.r.t. ``params`` is the head's gradient with zeros
+elsewhere, and the backbone's weight gradients are never built (``mdiff_jax.rl.grpo``; measured in the tests).
+
+The optimizer state's layout depends on ``strategy`` (where the ``MaskedNode`` leaves sit): build a checkpoint
+restore target from ``head_optimizer(tx, abstract_params, strategy).init(abstract_params)``.
 """
 
 from __future__ import annotations
@@ -36,7 +39,6 @@ from typing import Any, Mapping
 import jax
 import optax
 
-TRAIN, FREEZE = "train", "freeze"
 HEAD_PATH = ("decoder", "heads")
 
 
@@ -53,43 +55,41 @@ def _check_strategy(params: Mapping, strategy: str) -> None:
         raise ValueError(f"no head {strategy!r}; params['decoder']['heads'] has {tuple(heads)}")
 
 
-def head_mask(params: Any, strategy: str) -> Any:
-    """Python bools with the structure of ``params``: True exactly on ``params['decoder']['heads'][strategy]``.
-
-    Works on concrete or abstract (``ShapeDtypeStruct``) trees; the leaves are plain bools (static under ``jit``).
+def freeze_masks(params: Any, strategy: str) -> tuple[Any, Any]:
+    """(train mask, frozen mask): Python bools with the structure of ``params``, True exactly on
+    ``params['decoder']['heads'][strategy]`` and exactly off it. Concrete or abstract (``ShapeDtypeStruct``) trees.
 
     Raises:
-        ValueError: if there is no head ``strategy``.
+        ValueError: there is no head ``strategy``.
     """
     _check_strategy(params, strategy)
     prefix = HEAD_PATH + (strategy,)
-
-    def is_head(path, _):
-        names = tuple(_key_name(p) for p in path)
-        return names[: len(prefix)] == prefix
-
-    return jax.tree_util.tree_map_with_path(is_head, params)
+    train = jax.tree_util.tree_map_with_path(
+        lambda path, _: tuple(_key_name(p) for p in path)[: len(prefix)] == prefix, params)
+    return train, jax.tree.map(lambda m: not m, train)
 
 
-def head_labels(params: Any, strategy: str) -> Any:
-    """``'train'`` on the head's leaves, ``'freeze'`` elsewhere (labels for ``optax.multi_transform``)."""
-    return jax.tree.map(lambda m: TRAIN if m else FREEZE, head_mask(params, strategy))
+def head_mask(params: Any, strategy: str) -> Any:
+    """The train mask of :func:`freeze_masks`."""
+    return freeze_masks(params, strategy)[0]
 
 
-def make_head_optimizer(tx: optax.GradientTransformation, params: Any, strategy: str) -> optax.GradientTransformation:
-    """``tx`` on ``params['decoder']['heads'][strategy]`` only; every other leaf gets exactly zero updates.
+def head_optimizer(inner: optax.GradientTransformation, params: Any, strategy: str) -> optax.GradientTransformation:
+    """``inner`` on head ``strategy`` only, exactly zero updates everywhere else (module docstring).
 
     Args:
-        tx: the inner transformation, e.g. ``optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-5))``. It
-            only ever sees the head's leaves (clip norm, weight decay and moments are head-only).
-        params: the full parameter tree (or its abstract shapes), for the labels.
+        inner: e.g. ``optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-5))``; it only ever sees the head's
+            leaves (clip norm, weight decay and moments are the head's).
+        params: the full parameter tree (or its abstract shapes), for the masks.
         strategy: head name.
-
-    Returns:
-        ``optax.multi_transform({'train': tx, 'freeze': optax.set_to_zero()}, labels)``. Its state holds moments for
-        the head only (``optax.MaskedNode`` on every frozen leaf).
     """
-    return optax.multi_transform({TRAIN: tx, FREEZE: optax.set_to_zero()}, head_labels(params, strategy))
+    train, frozen = freeze_masks(params, strategy)
+    return optax.chain(optax.masked(inner, train), optax.masked(optax.set_to_zero(), frozen))
+
+
+def apply_updates(params: Any, updates: Any, train_mask: Any) -> Any:
+    """``optax.apply_updates`` on the trainable leaves; every frozen leaf is returned as the same array (pitfall 5)."""
+    return jax.tree.map(lambda p, u, m: optax.apply_updates(p, u) if m else p, params, updates, train_mask)
 
 
 def get_head(params: Mapping, strategy: str) -> Any:
@@ -104,22 +104,6 @@ def replace_head(params: Mapping, strategy: str, head: Any) -> dict:
     decoder = params["decoder"]
     heads = {**decoder["heads"], strategy: head}
     return {**params, "decoder": {**decoder, "heads": heads}}
-
-
-def embed_head(params: Mapping, strategy: str, head_tree: Any, fill=None) -> dict:
-    """A full-structure tree with ``head_tree`` at the head and ``fill`` (default: zeros like ``params``) elsewhere.
-
-    Turns head-only gradients into the gradient tree a :func:`make_head_optimizer` transformation expects; the
-    fill values are never read by it (MaskedNode / set_to_zero), so under ``jit`` they cost nothing.
-    """
-    rest = jax.tree.map(jax.numpy.zeros_like, params) if fill is None else fill
-    return replace_head(rest, strategy, head_tree)
-
-
-def apply_head_updates(params: Mapping, updates: Mapping, strategy: str) -> dict:
-    """``optax.apply_updates`` on the head subtree only; frozen leaves are returned unchanged (bitwise, pitfall 5)."""
-    head = optax.apply_updates(get_head(params, strategy), get_head(updates, strategy))
-    return replace_head(params, strategy, head)
 
 
 def opt_state_arrays(opt_state: Any) -> list:
