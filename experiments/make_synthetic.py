@@ -27,6 +27,8 @@ flags.DEFINE_integer("batch_size", generator.BATCH_SIZE, "Scenes simulated toget
 flags.DEFINE_bool("compress", True, "Deflate the npz members (level 1: about 4x smaller files for ~3 ms per scene).")
 flags.DEFINE_enum("road_type", None, [t.name.lower() for t in roads.RoadType], "Only this road type (default: mixture).")
 flags.DEFINE_enum("style", None, list(drivers.STYLE_NAMES), "Only this ego driving style (default: mixture).")
+flags.DEFINE_integer("windows", 1, "Scenes per simulated world: more add training windows further into the same "
+                     "drives (scene_<i>_w<k>.npz, without the sim_ records).", lower_bound=1)
 flags.DEFINE_string("config", None, "Experiment config file whose data sizes (slot counts) to write (default: the "
                     "reference sizes of mdiff_jax.config.data_config).")
 
@@ -63,6 +65,7 @@ def main(argv):
         road_type=road_type,
         style=style,
         progress=_Progress(),
+        windows=FLAGS.windows,
     )
     logging.info("wrote %d scenes to %s in %.1f s (%.1f scenes/s)", summary["num_scenes"], FLAGS.out,
                  summary["elapsed_s"], summary["scenes_per_s"])

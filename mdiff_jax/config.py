@@ -53,10 +53,11 @@ def model_config() -> ml_collections.ConfigDict:
     # False: the released reference code (no residual after the DiT cross-attention and its second MLP).
     # True: the paper's Eq. 7 form, x = x + MHCA(x, Q_f); x = x + FFN(x).
     c.paper_residuals = False
-    # False: the reference, whose planner never sees the ego's own motion (it infers the speed from the scene).
-    # True: the decoder's global condition also embeds the ego's velocity (ego_current_state[4:6]; see
-    # EGO_STATUS_CHANNELS in model/dit.py). Reference weights load only with False.
-    c.ego_status = False
+    # '': the reference, whose planner never sees the ego's own motion (it infers the speed from the scene).
+    # 'velocity': the decoder's global condition also embeds the ego's velocity (ego_current_state[4:6]);
+    # 'kinematics': velocity, acceleration, steering and yaw rate ([4:10]; EGO_STATUS_CHANNELS in model/dit.py).
+    # Reference weights load only with ''.
+    c.ego_status = ""
     return c
 
 
@@ -69,6 +70,10 @@ def diffusion_config() -> ml_collections.ConfigDict:
     c.num_steps = 10  # DPM-Solver++ steps (11 network evaluations with denoise-to-zero)
     c.temperature = 0.5  # std of the initial future noise x_T
     c.alpha_planning_loss = 1.0  # L = L_neighbor + alpha * L_ego (Eq. 1)
+    # The ego's near future weighed up in L_ego: 1 + near_weight exp(-t / near_seconds), mean 1 (loss.ego_step_weights).
+    # 0 is the reference's plain mean.
+    c.ego_near_weight = 0.0
+    c.ego_near_seconds = 1.0
     c.ddim_eta = 1.0  # stochastic sampler (GRPO rollouts): 0 = deterministic DDIM, 1 = DDPM posterior
     return c
 

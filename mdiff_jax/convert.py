@@ -99,9 +99,9 @@ def _one_head_tree(params: Mapping[str, Any], head: str) -> dict:
 
 def _reference_layout(config) -> dict[str, _Tensor]:
     """PyTorch key -> where its values live in our tree, for ``config`` (one head)."""
-    if config.model.get("ego_status", False):
-        raise ValueError("config.model.ego_status is True, but the reference model has no ego-status embedding; "
-                         "its weights convert only with ego_status False")
+    if network.ego_status_channels(config.model.get("ego_status", "")):
+        raise ValueError(f"config.model.ego_status is {config.model.ego_status!r}, but the reference model has no "
+                         "ego-status embedding; its weights convert only with ego_status ''")
     tree = _one_head_tree(network.abstract_params(config), network.strategy_names(config)[0])
     layout: dict[str, _Tensor] = {}
     for path, leaf in traverse_util.flatten_dict(tree).items():

@@ -118,7 +118,7 @@ def test_wrong_config_fails_loudly(state_dict):
 
 def test_ego_status_config_is_refused(state_dict):
     config = CFG.copy_and_resolve_references()
-    config.model.ego_status = True
+    config.model.ego_status = "velocity"
     with pytest.raises(ValueError, match="ego_status"):
         convert.params_from_state_dict(state_dict, config)
 

@@ -61,8 +61,10 @@ def test_schedule_values_and_inverse_lambda():
     np.testing.assert_allclose(SDE.inverse_lambda(SDE.marginal_lambda(t)), t, rtol=2e-3, atol=1e-6)
     a0, s0 = SDE.alpha_sigma(jnp.float32(0.0))
     assert float(a0) == 1.0 and float(s0) == 0.0
-    np.testing.assert_allclose(SDE.alpha(1.0), 0.0066, atol=1e-4)
-    np.testing.assert_allclose(SDE.sigma(1e-3), 0.0105, atol=1e-4)
+    # The linear schedule's closed form: log alpha(t) = -t^2 (beta_max - beta_min) / 4 - t beta_min / 2, so
+    # alpha(1) = exp(-(19.9 / 4 + 0.05)) = 0.00657 and sigma(1e-3) = sqrt(1 - exp(2 log alpha(1e-3))) = 0.01049.
+    np.testing.assert_allclose(SDE.alpha(1.0), np.exp(-(20.0 - 0.1) / 4 - 0.1 / 2), rtol=1e-5)
+    np.testing.assert_allclose(SDE.sigma(1e-3), np.sqrt(-np.expm1(-2 * (1e-6 * 19.9 / 4 + 1e-3 * 0.05))), rtol=5e-4)
     assert sde_lib.VPSDE.from_config(diffusion_config()) == SDE
 
 
@@ -392,3 +394,19 @@ def test_stochastic_sampler_gaussian_toy(num_steps, eta):
         np.testing.assert_allclose(future[:, c].mean(), TOY_M[c], atol=0.03)
         if num_steps >= 100:
             np.testing.assert_allclose(future[:, c].std(), TOY_S[c], rtol=0.08)
+
+
+def test_ego_step_weights_favour_the_near_future_and_keep_the_mean():
+    from mdiff_jax.diffusion.loss import ego_step_weights, reduce_losses
+
+    w = np.asarray(ego_step_weights(80, 4.0, 1.0))
+    assert w.shape == (80,) and abs(w.mean() - 1.0) < 1e-6
+    assert np.all(np.diff(w) < 0) and w[0] / w[-1] == pytest.approx((1 + 4 * np.exp(-0.1)) / (1 + 4 * np.exp(-8.0)),
+                                                                    rel=1e-5)
+    np.testing.assert_allclose(ego_step_weights(80, 0.0, 1.0), 1.0)
+    # On an error that grows with the horizon, weighing the near future lowers the ego loss.
+    error = jnp.broadcast_to(jnp.linspace(0.1, 8.0, 80), (2, 3, 80))
+    mask = jnp.zeros((2, 2, 80), bool)
+    plain, _ = reduce_losses(error, mask)
+    near, _ = reduce_losses(error, mask, ego_step_weights(80, 4.0, 1.0))
+    assert float(near) < float(plain)

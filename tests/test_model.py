@@ -530,8 +530,9 @@ def test_paper_residuals_switch(params, encoded):
 
 
 def test_ego_status_switch(params, scenes):
-    """Off (the reference), no channel after the pose changes anything; on, the velocity changes the global condition
-    and the plan, through parameters of the trunk only, and the acceleration, steering and yaw rate still do not."""
+    """Off (the reference), no channel after the pose changes anything; 'velocity' changes the global condition and
+    the plan, through parameters of the trunk only, and the acceleration, steering and yaw rate still do not;
+    'kinematics' reads the steering and yaw rate too. An unknown setting is named."""
     def shifted(channels):
         moved = {**scenes, "ego_current_state": scenes["ego_current_state"].copy()}
         moved["ego_current_state"][:, channels] += 0.5
@@ -539,7 +540,7 @@ def test_ego_status_switch(params, scenes):
 
     x_t, t = noisy_trajectories(), jnp.array([0.5, 0.5])
     with_status = CFG.copy_and_resolve_references()
-    with_status.model.ego_status = True
+    with_status.model.ego_status = "velocity"
     status_params = network.random_params(with_status, seed=1)
     added = set(traverse_util.flatten_dict(status_params)) - set(traverse_util.flatten_dict(params))
     assert added and all(p[:3] == ("decoder", "trunk", "ego_status_embedding") for p in added)
@@ -549,8 +550,11 @@ def test_ego_status_switch(params, scenes):
         cond = network.precompute_condition(p, config, enc)
         return cond.route_encoding, network.denoise(p, config, cond, x_t, t, 0)
 
+    kinematics = CFG.copy_and_resolve_references()
+    kinematics.model.ego_status = "kinematics"
+    kinematic_params = network.random_params(kinematics, seed=1)
     cases = ((CFG, params, slice(4, 10), False), (with_status, status_params, slice(4, 6), True),
-             (with_status, status_params, slice(6, 10), False))
+             (with_status, status_params, slice(6, 10), False), (kinematics, kinematic_params, slice(8, 10), True))
     for config, p, channels, changes in cases:
         run = jax.jit(functools.partial(denoised, config))
         (route_a, out_a), (route_b, out_b) = run(p, scenes), run(p, shifted(channels))
@@ -560,3 +564,6 @@ def test_ego_status_switch(params, scenes):
             assert route_diff > 1e-3 and out_diff > 1e-3
         else:
             assert route_diff == 0.0 and out_diff == 0.0
+    with pytest.raises(ValueError, match="ego_status must be '' or one of .*'kinematics'.*got 'speed'"):
+        network.ego_status_channels("speed")
+    assert network.ego_status_channels(True) == "velocity" and network.ego_status_channels(False) == ""

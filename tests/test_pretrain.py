@@ -70,8 +70,9 @@ def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data, straight):
     assert summary["steps"] == 6 and len(summary["params_sha256"]) == 64
     records = [json.loads(line) for line in (straight / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6]
-    for key in ("loss", "ego_loss", "neighbor_loss", "grad_norm", "lr", "examples_per_sec"):
+    for key in ("loss", "ego_loss", "neighbor_loss", "grad_norm", "lr", "examples_per_sec", "train_s"):
         assert np.isfinite(records[-1][key]), key
+    assert np.all(np.diff([r["train_s"] for r in records]) > 0)
     assert sorted(int(p.name) for p in (straight / "checkpoints").iterdir() if p.name.isdigit()) == [2, 4, 6]
 
     killed = tmp_path / "killed"
@@ -87,8 +88,10 @@ def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data, straight):
     assert "resumed from" in resumed.stderr
     after = json.loads((killed / "summary.json").read_text())
     assert after["params_sha256"] == summary["params_sha256"]
-    steps = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()]
-    assert steps == [1, 2, 3, 4, 5, 6]
+    lines = [json.loads(line) for line in (killed / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4, 5, 6]
+    # Training time accumulates over the interruption: the resumed process counts on from the checkpoint's.
+    assert np.all(np.diff([r["train_s"] for r in lines]) > 0)
 
 
 @pytest.mark.parametrize("name", ["tiny", "small", "paper"])

@@ -78,9 +78,12 @@ def test_results_json_has_the_three_tables(run):
         assert abs(row["low_speed_pct"] + row["mid_speed_pct"] + row["high_speed_pct"] - 100.0) < 1e-3
     assert list(results["table2"]) == ["nonreactive", "reactive"]
     for rows in results["table2"].values():
-        assert list(rows) == heads + ["log_replay", "constant_velocity"]
+        assert list(rows) == heads + ["log_replay", "constant_velocity", "pdm_closed"]
         for row in rows.values():
-            assert set(row) == set(reproduce.TABLE2_COLUMNS) and 0.0 <= row["score"] <= 100.0
+            assert set(row) == set(reproduce.TABLE2_COLUMNS)
+        # The expert's own drive, replayed, is the best any planner can do here, and far ahead of driving blind.
+        assert rows["log_replay"]["score"] >= 80.0
+        assert rows["log_replay"]["score"] > rows["constant_velocity"]["score"]
     assert list(results["table3"]) == ["explicit", "implicit"]
     for points in results["table3"].values():
         assert list(points) == ["0", "1", "2"]
@@ -100,10 +103,15 @@ def test_results_json_has_the_three_tables(run):
             scores = point["scenario_scores"]
             assert len(scores) == results["meta"]["table3_num_scenarios"]
             assert abs(sum(scores) / len(scores) - point["score"]) < 1e-2
-    assert results["orderings"][3]["paired_se"] >= 0.0
+    # The claim's margin is explicit fall - implicit fall per scenario where the implicit score falls, else the
+    # explicit fall; its paired standard error is that of those per-scenario terms.
+    first, explicit, implicit = (np.asarray(results["table3"][d][e]["scenario_scores"])
+                                 for d, e in (("explicit", "0"), ("explicit", "2"), ("implicit", "2")))
+    terms = implicit - explicit if np.mean(first - implicit) > 0 else first - explicit
+    assert results["orderings"][3]["paired_se"] == pytest.approx(reproduce.paired_standard_error(terms), rel=1e-4)
     # The speed change alone, priced with the log's path at each design's speed ratio on the same scenarios.
     cost = results["table3_speed_cost"]
-    assert 0.0 <= cost["log_replay"] <= 100.0
+    assert cost["log_replay"] >= 80.0  # the log's path at its own pace drives as the log does
     for design, points in results["table3"].items():
         assert cost[design]["speed_ratio"] == pytest.approx(points["2"]["avg_speed"] / points["0"]["avg_speed"])
         assert cost[design]["cost"] == pytest.approx(cost["log_replay"] - cost[design]["score"])

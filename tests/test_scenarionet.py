@@ -435,3 +435,38 @@ def test_real_waymo_traffic_lights(cfg):
     controlled = [src.lanes.ids.index(lane) for lane in ("272", "316", "317", "321")]  # LANE_STATE_STOP from step 6
     assert (src.lights[controlled, 6:] == sn.RED).all() and (src.lights[controlled, :6] == sn.UNKNOWN).all()
     assert (scene["sim_traffic_light"] == sn.RED).any()  # those lanes are > 100 m away, so only in the sim crop
+
+
+def _broken(edit):
+    raw = copy.deepcopy(make_scene("waymo"))
+    edit(raw)
+    return raw
+
+
+def _ego(raw):
+    return raw["tracks"][raw["metadata"]["sdc_id"]]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda raw: raw.clear(), r"no 'metadata'"),
+    (lambda raw: raw.pop("tracks"), r"no 'tracks'"),
+    (lambda raw: raw["metadata"].update(sdc_id="nobody"), r"metadata.sdc_id 'nobody' names no track"),
+    (lambda raw: _ego(raw)["state"].pop("position"), r"track .*: no state.position"),
+    (lambda raw: _ego(raw)["state"].update(position=np.zeros(5)), r"position: shape \(5,\), expected \(T, 2\|3\)"),
+    (lambda raw: _ego(raw)["state"].update(position=[["a", "b"]] * 3), r"position: not numeric"),
+    (lambda raw: _ego(raw)["state"].update(valid=np.ones(7)), r"valid: 7 steps, the track has 121"),
+    (lambda raw: raw["metadata"].update(ts=np.zeros(STEPS)), r"metadata.ts is not increasing"),
+])
+def test_format_errors_name_the_field(edit, message):
+    with pytest.raises(sn.ScenarioFormatError, match=message):
+        sn.read_scenario(_broken(edit), "broken.pkl")
+    with pytest.raises(sn.ScenarioFormatError, match="expected a dict, got list"):
+        sn.read_scenario([], "broken.pkl")
+
+
+def test_other_tracks_must_match_the_scene_length():
+    def shorten(raw):
+        other = next(k for k in raw["tracks"] if k != raw["metadata"]["sdc_id"])
+        raw["tracks"][other]["state"]["position"] = raw["tracks"][other]["state"]["position"][:50]
+    with pytest.raises(sn.ScenarioFormatError, match=r"track .*: 50 steps, the scene has 121"):
+        sn.read_scenario(_broken(shorten), "broken.pkl")

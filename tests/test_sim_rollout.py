@@ -292,8 +292,9 @@ def test_benchmark_function(scn, data_config):
     assert out["scenario_seconds_per_wall_second"] == pytest.approx(2 * out["sim_seconds_per_wall_second"])
 
 
-def test_diffusion_planner_in_the_loop(scn, data_config):
-    """The real planner (random tiny parameters, 2 solver steps) inside the scan, two heads switched mid-episode."""
+def test_diffusion_planner_in_the_loop_switches_heads_mid_episode(scn, data_config):
+    """The real planner (random tiny parameters, every head different, 2 solver steps) inside the scan: switching the
+    head at step 5 leaves the episode as it was up to the switch and changes it after, with one compilation."""
     from experiments.configs import tiny
     from mdiff_jax.model import network
 
@@ -306,13 +307,16 @@ def test_diffusion_planner_in_the_loop(scn, data_config):
     config.model.hidden_dim = 32
     config.model.encoder_depth = config.model.decoder_depth = 1
     config.diffusion.num_steps = 2
-    params = network.init_params(config, jax.random.key(0))
+    params = network.random_params(config, seed=0)
     small = jax.tree.map(lambda a: a[:2], scn)
     steps = 10
     fn = rollout.make_rollout(rollout.model_planner(params, config), data_config=config.data,
                               current=int(scn["current_index"][0]), num_steps=steps, plan_interval=5)
-    schedule = jnp.array([0] * 5 + [1] * 5, jnp.int32)
-    ep = jax.device_get(fn(small, schedule, jax.random.key(1)))
-    assert ep["ego_pose"].shape == (2, steps, 3) and np.isfinite(ep["ego_pose"]).all()
-    fn(small, 1 - schedule, jax.random.key(1))
+    run = lambda schedule: jax.device_get(fn(small, jnp.asarray(schedule, jnp.int32), jax.random.key(1)))  # noqa
+    base, switched = run([0] * steps), run([0] * 5 + [1] * 5)
+    assert np.isfinite(switched["ego_pose"]).all()
+    # Poses are recorded before each step's update: steps 0-5 are driven by the first plan in both episodes (the
+    # second plan, at step 5, moves the car from step 6 on).
+    np.testing.assert_array_equal(switched["ego_pose"][:, :6], base["ego_pose"][:, :6])
+    assert np.abs(switched["ego_pose"][:, 7:] - base["ego_pose"][:, 7:]).max() > 1e-3
     assert fn._cache_size() == 1

@@ -380,3 +380,25 @@ def test_parked_vehicles_and_static_objects_stand_still(dataset):
             assert np.argmax(objects[rows[row], 6:]) == scene["sim_agent_static_type"][row]
         assert int((kind >= 0).sum()) <= SIM_NUM_AGENTS
     assert found_static
+
+
+def test_training_windows_follow_the_same_drive(tmp_path, config):
+    """Window k of a world is the scene at a later current step of the same log: its ego future is the log's from
+    there, in that step's frame; only the world's own scene carries the closed loop's sim_ records."""
+    world = generator.accepted_worlds(SEED, [3], config)[0]
+    scenes = generator.to_scenes(world, config, windows=3)
+    steps = generator.window_steps(config, 3)
+    assert steps == [config.time_len - 1, 55, 170 - config.future_len]
+    assert "sim_ego_state" in scenes[0] and not any(k.startswith("sim_") for k in scenes[1])
+    log = scenes[0]["sim_ego_state"]  # the log in the frame of the world's own current step
+    for scene, now in zip(scenes, steps):
+        origin, heading = log[now, :2], log[now, 2]
+        rotation = np.array([[np.cos(heading), np.sin(heading)], [-np.sin(heading), np.cos(heading)]])
+        expected = (log[now + 1:now + 1 + config.future_len, :2] - origin) @ rotation.T
+        np.testing.assert_allclose(scene["ego_agent_future"][:, :2], expected, atol=2e-3)
+        assert scene["meta_window"] == steps.index(now)
+    summary = generator.write_dataset(tmp_path, 2, SEED, config, num_workers=1, windows=3)
+    assert summary["windows"] == 3
+    assert sorted(p.name for p in tmp_path.glob("*.npz")) == [
+        "scene_000000.npz", "scene_000000_w1.npz", "scene_000000_w2.npz",
+        "scene_000001.npz", "scene_000001_w1.npz", "scene_000001_w2.npz"]

@@ -13,7 +13,7 @@ import pytest
 
 from mdiff_jax.training import checkpoint as ckpt
 from mdiff_jax.training.metrics import MetricsLog, Progress, format_duration, write_json_atomic
-from mdiff_jax.training.optim import ema_update, warmup_then_constant
+from mdiff_jax.training.optim import ema_update, make_optimizer, warmup_then_constant
 
 
 def _state(value: float):
@@ -107,6 +107,19 @@ def test_reference_warmup_schedule_is_per_epoch():
     factors = [float(schedule(epoch * 10 + 3)) / 5e-4 for epoch in range(7)]
     np.testing.assert_allclose(factors, [0.1, 0.325, 0.55, 0.775, 1.0, 1.0, 1.0], rtol=1e-6)
     assert float(schedule(0)) == float(schedule(9))
+
+
+def test_cosine_schedule_warms_up_per_epoch_then_decays_to_its_floor():
+    import ml_collections
+
+    train = ml_collections.ConfigDict(dict(learning_rate=1e-3, warmup_epochs=3, num_steps=1000, lr_schedule="cosine",
+                                           lr_final_fraction=0.1, grad_clip_norm=1.0, weight_decay=0.0))
+    _, schedule = make_optimizer(train, steps_per_epoch=100)
+    np.testing.assert_allclose([float(schedule(s)) for s in (0, 150, 200, 600, 1000, 2000)],
+                               [1e-4, 5.5e-4, 1e-3, 1e-3 * (0.1 + 0.9 * 0.5), 1e-4, 1e-4], rtol=1e-5)
+    assert float(schedule(300)) < float(schedule(250)) < 1e-3
+    with pytest.raises(ValueError, match="lr_schedule must be one of .*got 'step'"):
+        make_optimizer(ml_collections.ConfigDict(dict(train.to_dict(), lr_schedule="step")), 100)
 
 
 def test_ema_update():

@@ -12,7 +12,8 @@ def pretrain_config() -> ml_collections.ConfigDict:
     c = get_base_config()
     c.data.dir = ""  # a directory or list file of scene npz files; empty: synthetic scenes in <workdir>/data
     c.data.eval_dir = ""  # held-out scenes; empty: the last data.num_eval files of data.dir, or synthetic
-    c.data.num_synthetic = 2000  # scenes generated when data.dir is empty
+    c.data.num_synthetic = 2000  # simulated worlds generated when data.dir is empty ...
+    c.data.synthetic_windows = 1  # ... each giving this many training scenes along its drive (generator.to_scenes)
     c.data.num_eval = 200  # held-out scenes for the final open-loop ADE
     c.data.skip_bad = False  # True: skip (and report) unreadable or malformed scene files instead of stopping
     c.data.prefetch = 4
@@ -25,6 +26,8 @@ def pretrain_config() -> ml_collections.ConfigDict:
     c.train.weight_decay = 0.01
     c.train.grad_clip_norm = 5.0
     c.train.warmup_epochs = 5
+    c.train.lr_schedule = "constant"  # the reference; 'cosine': decay to lr_final_fraction x the rate by num_steps
+    c.train.lr_final_fraction = 0.0
     c.train.ema_decay = 0.999
     # Diffusion times of the x0 loss: 'uniform' in t (the reference) or 'log_snr', uniform in half log-SNR
     # (mdiff_jax.diffusion.loss.sample_t_and_noise).

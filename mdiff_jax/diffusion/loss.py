@@ -138,13 +138,26 @@ def per_step_error(x0_hat: Array, all_gt: Array) -> Array:
     return jnp.sum((x0_hat[:, :, 1:] - all_gt[:, :, 1:]) ** 2, axis=-1)
 
 
-def reduce_losses(dpm_loss: Array, neighbor_future_mask: Array) -> tuple[Array, Array]:
+def ego_step_weights(future_len: int, near_weight: float, near_seconds: float, dt: float = 0.1) -> Array:
+    """[T] weights of the ego's future steps, mean 1: 1 + near_weight exp(-t_k / near_seconds), normalised.
+
+    ``near_weight`` 0 is the reference's plain mean. Closed loop executes the first second of each plan, where an
+    error of 0.4 m (a few hundredths in the normalised space the loss sees) turns the car off its lane.
+    """
+    t = dt * jnp.arange(1, future_len + 1, dtype=jnp.float32)
+    w = 1.0 + near_weight * jnp.exp(-t / max(near_seconds, 1e-6))
+    return w / jnp.mean(w)
+
+
+def reduce_losses(dpm_loss: Array, neighbor_future_mask: Array, ego_weights: Array | None = None
+                  ) -> tuple[Array, Array]:
     """(ego loss, neighbour loss) from the per-step error [B, P, T] and the mask [B, P - 1, T] (True = invalid).
 
-    Ego: plain mean over all B x T ego steps. Neighbours: mean over valid neighbour steps, 0 if there are none
-    (gradient-safe: the denominator never reaches 0).
+    Ego: mean over all B x T ego steps, weighted by ``ego_weights`` [T] (:func:`ego_step_weights`) if given.
+    Neighbours: mean over valid neighbour steps, 0 if there are none (gradient-safe: the denominator never reaches 0).
     """
-    ego_loss = jnp.mean(dpm_loss[:, 0])
+    ego = dpm_loss[:, 0] if ego_weights is None else dpm_loss[:, 0] * ego_weights
+    ego_loss = jnp.mean(ego)
     valid = jnp.logical_not(neighbor_future_mask)
     count = jnp.sum(valid)
     total = jnp.sum(jnp.where(valid, dpm_loss[:, 1:], 0.0))
@@ -160,6 +173,7 @@ def diffusion_loss(
     z: Array,
     alpha_planning_loss: float = 1.0,
     sde: VPSDE = VPSDE(),
+    ego_weights: Array | None = None,
 ) -> tuple[Array, dict[str, Array]]:
     """x0-prediction diffusion loss, paper Eq. 1 (reference `loss.py:diffusion_loss_func`, x_start).
 
@@ -171,12 +185,13 @@ def diffusion_loss(
         z: [B, P, T, D] standard-normal noise for the future.
         alpha_planning_loss: weight of the ego loss, `config.diffusion.alpha_planning_loss`.
         sde: noise schedule.
+        ego_weights: [T] weights of the ego's steps (:func:`ego_step_weights`); None: the reference's plain mean.
 
     Returns:
         (loss, {'ego_loss', 'neighbor_loss'}) scalars.
     """
     x_t = q_sample(sde, all_gt, t, z)
     x0_hat = denoise_fn(x_t, t)
-    ego_loss, neighbor_loss = reduce_losses(per_step_error(x0_hat, all_gt), neighbor_future_mask)
+    ego_loss, neighbor_loss = reduce_losses(per_step_error(x0_hat, all_gt), neighbor_future_mask, ego_weights)
     loss = neighbor_loss + alpha_planning_loss * ego_loss
     return loss, {"ego_loss": ego_loss, "neighbor_loss": neighbor_loss}

@@ -34,7 +34,8 @@ FINAL_LAYER_EXPANSION = 4  # final_layer.proj hidden = 4 * hidden_dim, independe
 # ego_current_state channels the optional ego-status embedding reads: the velocity vx, vy. Not the acceleration,
 # steering or yaw rate: in closed loop those come back from the tracker that follows the last plan. Reading them gave
 # the tiny base head a closed-loop score of 4.1, against 21.1 with the velocity only (BUILD_NOTES, Model).
-EGO_STATUS_CHANNELS = slice(4, 6)
+# ``config.model.ego_status``: which channels of ``ego_current_state`` the ego-status embedding reads.
+EGO_STATUS_CHANNELS = {"velocity": slice(4, 6), "kinematics": slice(4, 10)}  # vx, vy (+ ax, ay, steering, yaw rate)
 
 
 def modulate(x: jax.Array, shift: jax.Array, scale: jax.Array) -> jax.Array:
@@ -181,10 +182,10 @@ class DiTTrunk(nn.Module):
         route_dropout_rate: ``encoder_drop_path_rate`` (the reference builds the RouteEncoder with it).
         paper_residuals: See :class:`DiTBlock`.
         route_mixer_tokens, route_mixer_channels, preproj_hidden: widths the reference hard-codes (32, 64, 512).
-        ego_status: Not in the reference (``config.model.ego_status``): an Mlp(D, D) embedding of the ego's
-            normalised velocity (:data:`EGO_STATUS_CHANNELS`) is added to the route encoding, so it reaches
-            every block's and every head's adaLN condition. The reference's planner sees only the ego's pose and
-            must infer its speed from the scene.
+        ego_status: Not in the reference (``config.model.ego_status``): '' (off), 'velocity' or 'kinematics'
+            (:data:`EGO_STATUS_CHANNELS`): an Mlp(D, D) embedding of those normalised channels is added to the
+            route encoding, so it reaches every block's and every head's adaLN condition. The reference's planner
+            sees only the ego's pose and must infer its motion from the scene.
     """
 
     hidden_dim: int
@@ -197,7 +198,7 @@ class DiTTrunk(nn.Module):
     route_mixer_tokens: int = ROUTE_MIXER_TOKENS
     route_mixer_channels: int = ROUTE_MIXER_CHANNELS
     preproj_hidden: int = PREPROJ_HIDDEN
-    ego_status: bool = False
+    ego_status: str = ""
 
     def setup(self):
         d = self.hidden_dim
@@ -229,7 +230,8 @@ class DiTTrunk(nn.Module):
         route_encoding = self.route_encoder(route_lanes, train)
         self.sow("intermediates", "route_encoding", route_encoding)
         if self.ego_status:
-            route_encoding = route_encoding + self.ego_status_embedding(ego_state[:, EGO_STATUS_CHANNELS])
+            channels = EGO_STATUS_CHANNELS[self.ego_status]
+            route_encoding = route_encoding + self.ego_status_embedding(ego_state[:, channels])
         return route_encoding, tuple(block.cross_key_value(encoding) for block in self.blocks)
 
     def step_condition(self, t: jax.Array, route_encoding: jax.Array) -> tuple[jax.Array, tuple]:

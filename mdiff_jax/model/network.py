@@ -34,6 +34,7 @@ import numpy as np
 from flax import struct, traverse_util
 
 from mdiff_jax.data.scene import MODEL_INPUT_KEYS
+from mdiff_jax.model import dit
 from mdiff_jax.model.dit import DiTTrunk, FinalLayer
 from mdiff_jax.model.encoder import Encoder
 
@@ -147,6 +148,21 @@ def build_encoder(config) -> Encoder:
     )
 
 
+def ego_status_channels(value) -> str:
+    """``config.model.ego_status`` as a :data:`mdiff_jax.model.dit.EGO_STATUS_CHANNELS` key, '' for off; a bool
+    (older configs) means 'velocity' or off.
+
+    Raises:
+        ValueError: an unknown value, naming the known ones.
+    """
+    if isinstance(value, bool):
+        return "velocity" if value else ""
+    if value not in ("",) + tuple(dit.EGO_STATUS_CHANNELS):
+        raise ValueError(f"config.model.ego_status must be '' or one of {tuple(dit.EGO_STATUS_CHANNELS)}, "
+                         f"got {value!r}")
+    return value
+
+
 def build_trunk(config) -> DiTTrunk:
     """The Linen DiT trunk module for ``config.model``."""
     m = config.model
@@ -161,7 +177,7 @@ def build_trunk(config) -> DiTTrunk:
         route_mixer_tokens=int(m.route_mixer_tokens),
         route_mixer_channels=int(m.route_mixer_channels),
         preproj_hidden=int(m.preproj_hidden),
-        ego_status=bool(m.get("ego_status", False)),
+        ego_status=ego_status_channels(m.get("ego_status", "")),
     )
 
 

@@ -50,12 +50,17 @@ def _resample(line, num):
 
 
 def ego_current_state(speed, accel, steering, yaw_rate):
-    """[10] x, y, cos, sin, vx, vy, ax, ay, steering, yaw rate in the ego's own frame, with the reference's clips."""
+    """[10] x, y, cos, sin, vx, vy, ax, ay, steering, yaw rate in the ego's own frame, with the reference's clips.
+
+    (ax, ay) is the velocity vector's rate of change seen from the current frame, as the logs give it: the
+    longitudinal acceleration and the centripetal v w.
+    """
     omega = jnp.clip(yaw_rate, -YAW_RATE_LIMIT, YAW_RATE_LIMIT)
     steer = jnp.clip(jnp.arctan(omega * EGO_WHEELBASE / jnp.maximum(speed, 1e-6)), -STEERING_LIMIT, STEERING_LIMIT)
     slow = speed < MIN_SPEED_FOR_STEERING
     z = jnp.zeros_like(speed)
-    return jnp.stack([z, z, z + 1, z, speed, z, accel, z, jnp.where(slow, 0.0, steer), jnp.where(slow, 0.0, omega)])
+    return jnp.stack([z, z, z + 1, z, speed, z, accel, speed * yaw_rate, jnp.where(slow, 0.0, steer),
+                      jnp.where(slow, 0.0, omega)])
 
 
 def _lane_block(scn, rows, ok, pose, light_now, num_points):

@@ -19,6 +19,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+CHECKPOINT_DIR = "checkpoints"  # under a run directory
+
 STATE_ITEM = "state"
 
 
@@ -32,7 +34,7 @@ class Checkpointer:
     """
 
     def __init__(self, workdir, max_to_keep: int = 3, async_save: bool = True):
-        self.directory = Path(workdir).absolute() / "checkpoints"
+        self.directory = Path(workdir).absolute() / CHECKPOINT_DIR
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, create=True, enable_async_checkpointing=async_save,
             cleanup_tmp_directories=True)

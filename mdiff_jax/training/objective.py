@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 
 from mdiff_jax.data.augmentation import perturb_current_state
-from mdiff_jax.diffusion.loss import diffusion_loss, prepare_targets, sample_t_and_noise
+from mdiff_jax.diffusion.loss import diffusion_loss, ego_step_weights, prepare_targets, sample_t_and_noise
 from mdiff_jax.diffusion.sde import VPSDE
 from mdiff_jax.model import network
 from mdiff_jax.planner import normalized_inputs
@@ -27,6 +27,9 @@ def make_pretrain_loss(config, strategy_id: int = 0):
     """
     sde = VPSDE.from_config(config.diffusion)
     future_shape = (1 + config.data.predicted_neighbor_num, config.data.future_len, 4)
+    near = float(config.diffusion.get("ego_near_weight", 0.0))
+    ego_weights = (ego_step_weights(config.data.future_len, near, float(config.diffusion.get("ego_near_seconds", 1.0)))
+                   if near else None)
 
     def loss_fn(params, batch, rng, train: bool = True):
         augment_rng, encoder_rng, decoder_rng, noise_rng = jax.random.split(rng, 4)
@@ -45,6 +48,6 @@ def make_pretrain_loss(config, strategy_id: int = 0):
                                    rng=decoder_rng if dropout else None)
 
         return diffusion_loss(denoise_fn, targets.all_gt, targets.neighbor_future_mask, t, z,
-                              config.diffusion.alpha_planning_loss, sde)
+                              config.diffusion.alpha_planning_loss, sde, ego_weights)
 
     return loss_fn

@@ -108,17 +108,20 @@ def prepare_data(config, workdir: Path, search=()) -> RunData:
     from mdiff_jax.data import synthetic
 
     dirs = []
-    for name, num, seed in (("train", data.num_synthetic, config.seed), ("eval", data.num_eval, config.seed + 1)):
-        out = find_synthetic(search, name, num, seed, data) or workdir / "data" / name
+    windows = int(data.get("synthetic_windows", 1))
+    for name, num, seed, per_world in (("train", data.num_synthetic, config.seed, windows),
+                                       ("eval", data.num_eval, config.seed + 1, 1)):
+        out = find_synthetic(search, name, num, seed, data, per_world) or workdir / "data" / name
         if not (out / "summary.json").exists():
-            logging.info("generating %d synthetic scenes into %s", num, out)
-            synthetic.write_dataset(out, num, seed=seed, data_config=data)
+            logging.info("generating %d synthetic worlds (%d scenes each) into %s", num, per_world, out)
+            synthetic.write_dataset(out, num, seed=seed, data_config=data, windows=per_world)
         dirs.append(out)
     return RunData(SceneDataset(dirs[0], data), SceneDataset(dirs[1], data))
 
 
-def find_synthetic(run_dirs, name: str, num: int, seed: int, data_config) -> Path | None:
-    """The first ``<run_dir>/data/<name>`` holding synthetic scenes generated with this count, seed and layout."""
+def find_synthetic(run_dirs, name: str, num: int, seed: int, data_config, windows: int = 1) -> Path | None:
+    """The first ``<run_dir>/data/<name>`` holding synthetic scenes generated with this count, seed, windows per
+    world and layout."""
     from mdiff_jax.config import data_config as layout_fields
 
     layout = {k: data_config[k] for k in layout_fields()}
@@ -129,7 +132,7 @@ def find_synthetic(run_dirs, name: str, num: int, seed: int, data_config) -> Pat
         except (OSError, json.JSONDecodeError):
             continue
         saved = made.get("data_config", {})
-        if (made.get("num_scenes"), made.get("seed")) == (num, seed) and all(
+        if (made.get("num_scenes"), made.get("seed"), made.get("windows", 1)) == (num, seed, windows) and all(
                 saved.get(k) == v for k, v in layout.items()):
             return candidate
     return None
@@ -186,6 +189,8 @@ def train_and_evaluate(config, workdir) -> dict:
         metrics_log.truncate_after(0)  # lines of a run killed before its first checkpoint
     start_step = int(state["step"])
     position = DataPosition(int(state["data_position"]["epoch"]), int(state["data_position"]["index"]))
+    # Training seconds before this process (the interrupted runs'), so the log's train_s counts the whole run.
+    trained_before = float(_last_logged(metrics_log, "train_s", 0.0)) if resuming else 0.0
 
     train_step = make_train_step(config, tx, schedule)
     num_steps = config.train.num_steps
@@ -207,6 +212,7 @@ def train_and_evaluate(config, workdir) -> dict:
                 metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 now = time.perf_counter()
                 metrics["examples_per_sec"] = examples_window / max(now - t_window, 1e-9)
+                metrics["train_s"] = trained_before + now - t_start
                 t_window, examples_window = now, 0
                 metrics_log.write({"step": done, **metrics})
                 last_metrics = metrics
@@ -242,6 +248,6 @@ def train_and_evaluate(config, workdir) -> dict:
     return summary
 
 
-def _last_logged(metrics_log: MetricsLog, key: str) -> Any:
+def _last_logged(metrics_log: MetricsLog, key: str, default: Any = float("nan")) -> Any:
     records = metrics_log.read()
-    return records[-1].get(key, float("nan")) if records else float("nan")
+    return records[-1].get(key, default) if records else default

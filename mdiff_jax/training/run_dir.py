@@ -18,7 +18,7 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
-from mdiff_jax.training.checkpoint import STATE_ITEM, Checkpointer
+from mdiff_jax.training.checkpoint import CHECKPOINT_DIR, STATE_ITEM, Checkpointer
 
 CONFIG_FILE = "config.json"
 INIT_FILE = "init.json"  # {"init": the run directory this run's parameters came from, ...}
@@ -102,7 +102,7 @@ def load_state_tree(workdir, step: int | None = None) -> tuple[dict, int]:
     Enough for parameters (plain dicts already); optimizer states come back as containers, not optax types, so a
     resuming trainer restores with its own abstract state instead (:meth:`Checkpointer.restore`).
     """
-    directory = Path(workdir).absolute() / "checkpoints"
+    directory = Path(workdir).absolute() / CHECKPOINT_DIR
     if not directory.is_dir():
         raise FileNotFoundError(f"{directory}: no checkpoints")
     steps = sorted(int(p.name) for p in directory.iterdir() if p.name.isdigit())

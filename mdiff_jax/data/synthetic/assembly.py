@@ -397,6 +397,7 @@ def assemble(
     network: roads.RoadNetwork,
     lights: np.ndarray,
     meta: dict,
+    now: int | None = None,
 ) -> dict:
     """All scene arrays (the Diffusion Planner keys, ``sim_*`` and ``meta_*``) for one simulated world.
 
@@ -408,9 +409,13 @@ def assemble(
       network: the road network (crosswalks, intersection).
       lights: [num_arms, T] light states over the log window.
       meta: ``meta_*`` and string entries, stored as they are.
+      now: the log step that is the scene's current one (default: ``time_len - 1``, the log's own). A later one
+        gives a training window further into the same drive: its Diffusion Planner keys and ``meta_*`` only, since
+        the log then holds less than the closed loop's 15 s after it.
     """
     c = data_config
-    now = c.time_len - 1
+    window = now is not None and now != c.time_len - 1
+    now = c.time_len - 1 if now is None else now
     frame = EgoFrame(tracks.ego_xy[now], float(tracks.ego_heading[now]))
     ego = ego_log(tracks, frame)
     future = slice(now + 1, now + 1 + c.future_len)
@@ -451,9 +456,10 @@ def assemble(
     fill_lane_slots(scene, c, frame, lanes.polylines, lane_distance, on_route, light_state, lanes.speed_limit,
                     lanes.limit_known)
 
-    lane_index = _sim_lane_records(scene, lanes, route_blocks, lights, frame, ego["xy"])
-    _sim_agent_records(scene, tracks, lanes, lane_index, chosen, statics, ego, xy, heading, velocity)
-    _sim_map_records(scene, network, frame)
+    if not window:
+        lane_index = _sim_lane_records(scene, lanes, route_blocks, lights, frame, ego["xy"])
+        _sim_agent_records(scene, tracks, lanes, lane_index, chosen, statics, ego, xy, heading, velocity)
+        _sim_map_records(scene, network, frame)
     scene.update(meta)
     return scene
 
@@ -614,6 +620,6 @@ def sim_key_spec(num_steps: int) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
 def meta_key_spec() -> dict[str, tuple[tuple[int, ...], np.dtype]]:
     """Shape and dtype of every ``meta_*`` key."""
     spec = {f"meta_{name}": ((), np.dtype(np.int32)) for name in
-            ("style", "road_type", "ego_maneuver", "traffic_density", "seed", "index", "attempt")}
+            ("style", "road_type", "ego_maneuver", "traffic_density", "seed", "index", "attempt", "window")}
     spec.update({f"meta_{name}": ((), np.dtype(np.float32)) for name in drivers.PARAMETER_NAMES})
     return spec

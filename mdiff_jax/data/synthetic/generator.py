@@ -122,11 +122,28 @@ def scene_meta(world: SimulatedWorld) -> dict:
     return meta
 
 
-def to_scene(world: SimulatedWorld, data_config) -> dict:
-    """The scene arrays of an accepted world."""
+def window_steps(data_config, windows: int) -> list[int]:
+    """The current steps of a world's ``windows`` scenes, spread evenly from the log's own (``time_len - 1``) to the
+    last that still has ``future_len`` steps after it."""
+    first, steps = data_config.time_len - 1, log_steps(data_config)[1]
+    last = steps - 1 - data_config.future_len
+    return sorted({int(round(x)) for x in np.linspace(first, last, windows)}) if windows > 1 else [first]
+
+
+def to_scenes(world: SimulatedWorld, data_config, windows: int = 1) -> list[dict]:
+    """The scene arrays of an accepted world: its own (with the ``sim_*`` records of a closed loop), then
+    ``windows - 1`` training windows further into the same drive (the Diffusion Planner keys and ``meta_*``)."""
     lanes = assembly.lane_table(world.geometry)
     blocks = assembly.route_roadblocks(lanes, world.network.ego.route)
-    return assembly.assemble(data_config, world.tracks, lanes, blocks, world.network, world.lights, scene_meta(world))
+    meta = scene_meta(world)
+    return [assembly.assemble(data_config, world.tracks, lanes, blocks, world.network, world.lights,
+                              dict(meta, meta_window=np.int32(k)), now=now)
+            for k, now in enumerate(window_steps(data_config, windows))]
+
+
+def to_scene(world: SimulatedWorld, data_config) -> dict:
+    """The scene arrays of an accepted world."""
+    return to_scenes(world, data_config)[0]
 
 
 def accepted_worlds(
@@ -173,17 +190,17 @@ def generate_scenes(
     return [to_scene(w, data_config) for w in accepted_worlds(seed, indices, data_config, batch_size, road_type, style)]
 
 
-def scene_path(out_dir, index: int) -> Path:
-    return Path(out_dir) / f"scene_{index:06d}.npz"
+def scene_path(out_dir, index: int, window: int = 0) -> Path:
+    return Path(out_dir) / (f"scene_{index:06d}.npz" if window == 0 else f"scene_{index:06d}_w{window}.npz")
 
 
 def _write_chunk(args) -> dict:
     """Worker: generate and write one chunk of scenes; returns its counts."""
-    out_dir, seed, indices, data_config, compress, batch_size, road_type, style = args
+    out_dir, seed, indices, data_config, compress, batch_size, road_type, style, windows = args
     counts = collections.Counter()
     for world in accepted_worlds(seed, indices, data_config, batch_size, road_type, style):
-        scene = to_scene(world, data_config)
-        io.save_scene(scene_path(out_dir, world.index), scene, data_config, compress=compress)
+        for window, scene in enumerate(to_scenes(world, data_config, windows)):
+            io.save_scene(scene_path(out_dir, world.index, window), scene, data_config, compress=compress)
         counts[("style", drivers.STYLE_NAMES[world.population.styles[0]])] += 1
         counts[("road_type", roads.RoadType(world.network.road_type).name.lower())] += 1
         counts[("maneuver", roads.Maneuver(world.network.ego.maneuver).name.lower())] += 1
@@ -203,6 +220,7 @@ def write_dataset(
     road_type: int | None = None,
     style: int | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    windows: int = 1,
 ) -> dict:
     """Writes ``num_scenes`` scene files and ``summary.json`` to ``out_dir``; returns the summary.
 
@@ -217,11 +235,14 @@ def write_dataset(
       road_type: force one :class:`roads.RoadType` (None: the mixture).
       style: force one :class:`drivers.Style` for the ego (None: the mixture).
       progress: called as progress(done, total, elapsed seconds) after every chunk.
+      windows: scenes per simulated world (:func:`to_scenes`): 1 writes ``scene_<index>.npz``; more add training
+        windows ``scene_<index>_w<k>.npz`` further into the same drives.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     chunks = [list(range(s, min(s + batch_size, num_scenes))) for s in range(0, num_scenes, batch_size)]
-    jobs = [(str(out_dir), seed, chunk, data_config, compress, batch_size, road_type, style) for chunk in chunks]
+    jobs = [(str(out_dir), seed, chunk, data_config, compress, batch_size, road_type, style, windows)
+            for chunk in chunks]
     counts = collections.Counter()
     done = 0
     begin = time.perf_counter()
@@ -248,6 +269,7 @@ def write_dataset(
 
     summary = {
         "num_scenes": num_scenes,
+        "windows": windows,
         "seed": seed,
         "compress": compress,
         "num_workers": num_workers,
