@@ -70,8 +70,8 @@ def diffusion_config() -> ml_collections.ConfigDict:
     c.num_steps = 10  # DPM-Solver++ steps (11 network evaluations with denoise-to-zero)
     c.temperature = 0.5  # std of the initial future noise x_T
     c.alpha_planning_loss = 1.0  # L = L_neighbor + alpha * L_ego (Eq. 1)
-    # The ego's near future weighed up in L_ego: 1 + near_weight exp(-t / near_seconds), mean 1 (loss.ego_step_weights).
-    # 0 is the reference's plain mean.
+    # The ego's near future weighed up in L_ego: 1 + near_weight exp(-t / near_seconds), mean 1
+    # (loss.ego_step_weights). 0 is the reference's plain mean.
     c.ego_near_weight = 0.0
     c.ego_near_seconds = 1.0
     c.ddim_eta = 1.0  # stochastic sampler (GRPO rollouts): 0 = deterministic DDIM, 1 = DDPM posterior

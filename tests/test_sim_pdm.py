@@ -1,4 +1,5 @@
-"""The route's centre line and the rule-based planner (mdiff_jax.sim.route, mdiff_jax.sim.pdm) on roads built by hand."""
+"""The route's centre line and the rule-based planner (mdiff_jax.sim.route, mdiff_jax.sim.pdm) on roads built by
+hand."""
 
 import numpy as np
 import pytest

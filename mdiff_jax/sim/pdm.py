@@ -84,9 +84,11 @@ class Obstacles:
         self.xy = jnp.concatenate([moving, still(statics[:, :2]), still(lanes[:, 0, :2])], 0)
         self.heading = jnp.concatenate([jnp.arctan2(agents[:, 3], agents[:, 2]), jnp.arctan2(statics[:, 3],
                                         statics[:, 2]), jnp.arctan2(lanes[:, 0, 3], lanes[:, 0, 2])], 0)
-        width = jnp.linalg.norm(lanes[:, 0, 4:6] - lanes[:, 0, 6:8], axis=-1)
-        self.size = jnp.concatenate([agents[:, 6:8], statics[:, 4:6], jnp.stack([width, jnp.zeros_like(width)], -1)])
-        self.speed = jnp.concatenate([jnp.linalg.norm(agents[:, 4:6], axis=-1), jnp.zeros(statics.shape[0] + lanes.shape[0])])
+        # A stop line is a point on its lane's centre line: only a path through it stops there (the lane beside
+        # ours may show red while ours is green).
+        self.size = jnp.concatenate([agents[:, 6:8], statics[:, 4:6], jnp.zeros((lanes.shape[0], 2))])
+        self.speed = jnp.concatenate([jnp.linalg.norm(agents[:, 4:6], axis=-1),
+                                      jnp.zeros(statics.shape[0] + lanes.shape[0])])
         self.kind = jnp.concatenate([kind, jnp.full(statics.shape[0], metrics.STATIC), jnp.full(lanes.shape[0], -1)])
         self.valid = jnp.concatenate([jnp.any(agents[:, :2] != 0, -1) | jnp.any(agents[:, 4:8] != 0, -1),
                                       jnp.any(statics[:, 4:6] != 0, -1), red])
@@ -206,8 +208,9 @@ def plan_one(obs, horizon: int) -> jax.Array:
     v0 = obs["ego_current_state"][4]
     nearest_route = jnp.argmin(jnp.linalg.norm(obs["route_lanes"][:, :, :2], axis=-1).min(-1)
                                + jnp.where(jnp.any(obs["route_lanes"][:, :, :2] != 0, (-1, -2)), 0.0, jnp.inf))
-    known = obs["route_lanes_has_speed_limit"][nearest_route, 0] & (obs["route_lanes_speed_limit"][nearest_route, 0] > 0)
-    limit = jnp.where(known, obs["route_lanes_speed_limit"][nearest_route, 0], FALLBACK_SPEED_LIMIT)
+    route_limit = obs["route_lanes_speed_limit"][nearest_route, 0]
+    known = obs["route_lanes_has_speed_limit"][nearest_route, 0] & (route_limit > 0)
+    limit = jnp.where(known, route_limit, FALLBACK_SPEED_LIMIT)
     obstacles = Obstacles(obs, horizon)
     on_path = Projection(obstacles, path)
     lane_tables = _scorer_map(obs)

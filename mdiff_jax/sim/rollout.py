@@ -14,8 +14,8 @@ frame: ``log_future`` [B, F + 1, 3] (F = ``data_config.future_len``: the logged 
 ``log_poses`` [B, T + 2F, 3]
 (the logged poses from the first simulated step on, T = the steps the log holds after it, extended at the last
 logged velocity), and for the rule-based planner the route's centre line ``route_path`` [B, N, 3]
-(:func:`mdiff_jax.sim.route.route_path`). The strategy id at step t is ``schedule[t]`` (a traced int array: changing it mid-episode needs
-no recompilation).
+(:func:`mdiff_jax.sim.route.route_path`). The strategy id at step t is ``schedule[t]`` (a traced int array:
+changing it mid-episode needs no recompilation).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The pre-training optimiser (reference ``train_predictor.py``): AdamW, global-norm clipping, per-epoch warm-up, EMA."""
+"""The pre-training optimiser (reference ``train_predictor.py``): AdamW, global-norm clipping, per-epoch warm-up
+(then constant, or a cosine decay), EMA."""
 
 from __future__ import annotations
 
