@@ -1,4 +1,4 @@
-"""A drive: talk to the planner and watch the strategy head switch mid-episode (issue 7 item 4).
+"""A drive: talk to the planner and watch the strategy head switch mid-episode.
 
     python -m experiments.drive --workdir=runs/tiny_heads --scenario=DIR/scene_000000.npz \
         --say="t=0:Take me to the station" --say="t=4:I'm running late" --say="t=9:it's starting to snow" \

@@ -75,6 +75,12 @@ def diffusion_config() -> ml_collections.ConfigDict:
     c.ego_near_weight = 0.0
     c.ego_near_seconds = 1.0
     c.ddim_eta = 1.0  # stochastic sampler (GRPO rollouts): 0 = deterministic DDIM, 1 = DDPM posterior
+    # Classifier guidance (diffusion.guidance): '' (off, the reference default), 'collision', 'drivable' or both
+    # joined by '+'; x0 moves by -scale sigma_t^2 / alpha_t grad E for t_min < t < t_max.
+    c.guidance = ""
+    c.guidance_scale = 0.5
+    c.guidance_t_min = 0.005
+    c.guidance_t_max = 0.1
     return c
 
 

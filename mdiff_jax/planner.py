@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from mdiff_jax.data.normalization import denormalize_state, normalize_observation
 from mdiff_jax.data.scene import INPUT_KEYS
-from mdiff_jax.diffusion import dpm_solver
+from mdiff_jax.diffusion import dpm_solver, guidance
 from mdiff_jax.diffusion.sde import VPSDE
 from mdiff_jax.model import network
 from mdiff_jax.xla_options import planning_compiler_options
@@ -65,7 +65,8 @@ def plan(params, scene: Mapping, strategy_id, rng: jax.Array, *, config) -> jax.
       [B, P, future_len, 4] (x, y, cos h, sin h) in metres: agent 0 is the ego plan, 1.. the neighbour predictions.
     """
     enc, cond = encode_and_condition(params, config, scene)
-    return _solve(config, network.make_denoise_fn(params, config, cond, strategy_id), enc.current_states, rng)
+    denoise_fn = network.make_denoise_fn(params, config, cond, strategy_id)
+    return _solve(config, guidance.guided_denoise(denoise_fn, scene, config.diffusion), enc.current_states, rng)
 
 
 def plan_all_strategies(params, scene: Mapping, rng: jax.Array, *, config) -> jax.Array:
@@ -89,6 +90,8 @@ def plan_all_strategies(params, scene: Mapping, rng: jax.Array, *, config) -> ja
             network.apply_head(head, trunk.replace(features=trunk.features[:, i * agents:(i + 1) * agents]))
             for i, head in enumerate(heads)
         ], axis=1)
+
+    denoise_fn = guidance.guided_denoise(denoise_fn, scene, config.diffusion, plans_per_scene=k)
 
     x_T = dpm_solver.initial_noise(rng, enc.current_states, config.data.future_len, config.diffusion.temperature)
     x0 = dpm_solver.sample(denoise_fn, jnp.tile(x_T, (1, k, 1, 1)), jnp.tile(enc.current_states, (1, k, 1)),

@@ -1,4 +1,4 @@
-"""The drive (issue 7 item 4): ``--say`` specs, the conversation's schedule of heads, and ``experiments.drive`` end to
+"""The drive: ``--say`` specs, the conversation's schedule of heads, and ``experiments.drive`` end to
 end with a micro random-init model on one synthetic scene, its heads switching at the said times."""
 
 from __future__ import annotations

@@ -97,7 +97,7 @@ def test_lateral_collision_at_fault_only_off_common_lanes(score):
     # A vehicle alongside drifts into the ego's side (1 m/s): not at fault while the ego is wholly in its lane,
     # at fault when the ego straddles the lane edge (a corner outside every lane: not common-or-connected).
     def sideswipe(ego_y):
-        ep = episode(y=ego_y, agents=[(geo.EGO_REAR_TO_CENTER, 3.5, 0.0, 10.0, 2.0, 4.5, cl.VEHICLE)])
+        ep = episode(y=ego_y, agents=[(geo.EGO_REAR_AXLE_TO_CENTER, 3.5, 0.0, 10.0, 2.0, 4.5, cl.VEHICLE)])
         t = np.arange(T) * DT
         ep["agent_state"][0, :, 1] = 3.5 + ego_y - 1.0 * t
         ep["agent_state"][0, :, 4] = -1.0

@@ -3,8 +3,8 @@
     python -m experiments.reproduce --config=experiments/configs/repro_cpu.py --workdir=runs/repro [--quick]
 
 The shared settings are top-level fields; the sizes are in two blocks of the same shape, ``full`` (about an hour
-from nothing on a 2-core VM) and ``quick`` (``--quick``: a pipeline check, 15 minutes from nothing on that VM in
-session 10, half of it the pre-training). Override a size in the block the run uses, e.g.
+from nothing on a 2-core VM) and ``quick`` (``--quick``: a pipeline check, about 15 minutes from nothing on that VM, half of
+it the pre-training). Override a size in the block the run uses, e.g.
 ``--config.quick.table2.num_scenarios=4``. The pre-training and GRPO hyper-parameters are those of
 ``pretrain_config`` and ``grpo_config`` (``tiny`` and ``grpo_tiny``); a block's ``pretrain`` / ``grpo`` entries are
 overrides of those files' fields (a field they do not have is an error).
@@ -39,7 +39,7 @@ def get_config():
     c.table3_strategy = "conservative"  # the paper's Table 3 head (its average speed goes down with training)
     c.table3_designs = ("explicit", "implicit")  # grpo.rewards.design of the two Table 3 runs
     c.seed = 0  # planner noise of the evaluations
-    # Stage tradeoff (issue 9, beyond the paper): GRPO variants of one head, explicit rewards, each a set of
+    # Stage tradeoff (beyond the paper): GRPO variants of one head, explicit rewards, each a set of
     # overrides of the grpo_config file, scored like Table 3 (open-loop average speed, closed-loop score) after each
     # of the profile's tradeoff.steps GRPO steps. The reference, "grpo_tiny", is the file as it is: the ranking keeps
     # each variant's largest shift within the reference's score loss.
@@ -61,8 +61,8 @@ def get_config():
     # steps every head trains for (the paper's epoch is a pass over its data, ~500 of our steps). Its closed loop is
     # table2's (non-reactive, num_steps, plan_interval, batch_size).
     c.full = _profile(
-        # tiny as it is (2,000 scenes, 1,000 steps), 500 held out (Table 3's 500). A 2,000-step pre-training (session 7,
-        # the first ego_status version) left GRPO's 40 steps unable to move the heads: every held-out reward fell.
+        # tiny as it is (2,000 scenes, 1,000 steps), 500 held out (Table 3's 500). A 2,000-step pre-training
+        # left GRPO's 40 steps unable to move the heads: every held-out reward fell.
         pretrain={"data": {"num_eval": 500}},
         grpo={},  # grpo_tiny as it is: 160 steps per strategy
         table1={"num_scenes": 500, "batch_size": 16},
@@ -72,7 +72,7 @@ def get_config():
         tradeoff={"steps": (40, 80, 160), "num_scenes": 500, "num_scenarios": 100},
         figures={"profile_scenes": 64},
     )
-    # quick: the README's tiny pre-training as it is (7 of the 15 minutes from nothing on a 2-core VM, session 10),
+    # quick: the README's tiny pre-training as it is (about 7 of the 15 minutes from nothing on a 2-core VM),
     # grpo_tiny's 160 steps per head, and small evaluation sets.
     c.quick = _profile(
         pretrain={},

@@ -1,8 +1,7 @@
 """About an hour of pre-training on a 2-core CPU: `tiny`'s recipe with twice the width, batch and scenes.
 
 The step costs ~3.7 s on two cores (0.27 steps/s at batch 32, BUILD_NOTES "Measured results"), so 900 steps are
-~56 minutes; data generation and the 400-scene evaluation add two or three. Until session 11 this file asked for
-6,000 steps of 64 on the paper's 70 lanes and 32 neighbours: 15 s a step, about a day.
+~56 minutes; data generation and the 400-scene evaluation add two or three.
 """
 
 from experiments.configs.common import pretrain_config

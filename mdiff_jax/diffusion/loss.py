@@ -108,7 +108,7 @@ def sample_t_and_noise(
     - ``'log_snr'``: lambda = lambda(t_eps) + u (lambda(1) - lambda(t_eps)), t = inverse_lambda(lambda), i.e. uniform
       in half log-SNR, the variable whose grid DPM-Solver++ walks in equal steps, so every solver step's stretch of
       time gets an equal share of the training draws. Half of them then have SNR > 1 (t < 0.25), where x_t still
-      says much about x_0; with ``'uniform'`` a quarter do (BUILD_NOTES, Training, session 9).
+      says much about x_0; with ``'uniform'`` a quarter do.
 
     Args:
         rng: PRNG key.

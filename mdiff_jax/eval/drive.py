@@ -1,4 +1,4 @@
-"""A drive: one closed-loop episode whose strategy head follows what the user says (issue 7 item 4).
+"""A drive: one closed-loop episode whose strategy head follows what the user says.
 
 The conversation (:mod:`mdiff_jax.intent.script`) gives one head id per simulation step; the simulator
 (:func:`mdiff_jax.sim.rollout.make_rollout`) takes that schedule as a traced array, so the heads switch

@@ -1,4 +1,4 @@
-"""Figures of a planner on scenes (issue 6 item 6; program: ``experiments/plot.py``).
+"""Figures of a planner on scenes (program: ``experiments/plot.py``).
 
 * :func:`save_strategies_plot`: one scene with every strategy head's plan overlaid (one colour per head) and the
   expert's logged future, over :func:`mdiff_jax.eval.plot_scene.draw_scene`.

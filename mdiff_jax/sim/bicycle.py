@@ -6,13 +6,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from mdiff_jax.sim.geometry import EGO_REAR_TO_CENTER, EGO_WHEELBASE, wrap_angle
+from mdiff_jax.constants import DT, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, MIN_SPEED_FOR_STEERING, wrap_angle
 
 MAX_STEERING = jnp.pi / 3
 ACCEL_TIME_CONSTANT = 0.2
 STEERING_TIME_CONSTANT = 0.05
-LOG_DT = 0.1
-MIN_SPEED_FOR_STEERING = 0.2  # the reference's clip of the ego's steering input (reference_architecture.md §8)
 
 
 class EgoState(NamedTuple):
@@ -33,7 +31,7 @@ class EgoState(NamedTuple):
 
     def center_accel_lon(self):
         """§5 centre-acceleration quirk: a + d (w^2 + dw/dt)."""
-        return self.accel + EGO_REAR_TO_CENTER * (self.yaw_rate ** 2 + self.yaw_accel)
+        return self.accel + EGO_REAR_AXLE_TO_CENTER * (self.yaw_rate ** 2 + self.yaw_accel)
 
 
 def from_log(ego_rows: jnp.ndarray) -> EgoState:
@@ -49,7 +47,7 @@ def from_log(ego_rows: jnp.ndarray) -> EgoState:
     x, y, h, vx, vy, ax, ay = (row[..., i] for i in range(7))
     accel = ax * jnp.cos(h) + ay * jnp.sin(h)
     speed = jnp.hypot(vx, vy)
-    yaw_rate = wrap_angle(ego_rows[..., 2, 2] - ego_rows[..., 0, 2]) / (2 * LOG_DT)
+    yaw_rate = wrap_angle(ego_rows[..., 2, 2] - ego_rows[..., 0, 2]) / (2 * DT)
     moving = speed >= MIN_SPEED_FOR_STEERING
     yaw_rate = jnp.where(moving, yaw_rate, 0.0)
     steering = jnp.clip(jnp.arctan(yaw_rate * EGO_WHEELBASE / jnp.maximum(speed, 1e-6)), -MAX_STEERING, MAX_STEERING)

@@ -7,18 +7,11 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-EGO_WIDTH = 2.297
-EGO_LENGTH = 5.176
-EGO_REAR_TO_CENTER = 1.461
-EGO_WHEELBASE = 3.089
+from mdiff_jax.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, EGO_WIDTH, wrap_angle  # noqa: F401
+
 # A box corner at least this far from every drivable polygon is off road (nuPlan drivable-area compliance, §8.2);
 # the GRPO off-road reward (mdiff_jax.rl.rewards) uses the same tolerance.
 DRIVABLE_TOLERANCE = 0.3
-
-
-def wrap_angle(a):
-    """Wraps angles to [-pi, pi)."""
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def box_corners(x, y, heading, width, length):
@@ -34,7 +27,7 @@ def box_corners(x, y, heading, width, length):
 
 def ego_center(pose):
     """Box centre pose [..., 3] from rear-axle poses [..., 3] (§3)."""
-    return jnp.concatenate([pose[..., :2] + EGO_REAR_TO_CENTER * jnp.stack(
+    return jnp.concatenate([pose[..., :2] + EGO_REAR_AXLE_TO_CENTER * jnp.stack(
         [jnp.cos(pose[..., 2]), jnp.sin(pose[..., 2])], -1), pose[..., 2:3]], -1)
 
 

@@ -75,9 +75,8 @@ except ImportError as error:  # pragma: no cover - exercised by the test that hi
 import jax
 import jax.numpy as jnp
 
+from mdiff_jax.constants import DT, wrap_angle
 from mdiff_jax.sim import observation, tracker
-
-DT = 0.1  # s, the planner's step
 POLICY_FREQUENCY = 10  # Hz: one action per planner step
 SIMULATION_FREQUENCY = 20  # Hz: two physics steps per action
 REPLAN_STEPS = 5  # a new plan every 0.5 s
@@ -129,10 +128,6 @@ def mirror_xy(xy) -> np.ndarray:
 
 def mirror_heading(heading):
     return -np.asarray(heading, np.float64)
-
-
-def wrap_angle(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def to_frame(points, pose) -> np.ndarray:

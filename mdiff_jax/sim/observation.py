@@ -13,12 +13,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mdiff_jax.sim.geometry import EGO_WHEELBASE, wrap_angle
+from mdiff_jax.constants import EGO_WHEELBASE, MIN_SPEED_FOR_STEERING, STEERING_LIMIT, YAW_RATE_LIMIT, wrap_angle
 
 QUERY_RADIUS = 100.0
-STEERING_LIMIT = 2 * jnp.pi / 3
-YAW_RATE_LIMIT = 0.95
-MIN_SPEED_FOR_STEERING = 0.2
 
 
 def to_frame(points, pose):

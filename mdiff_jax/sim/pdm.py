@@ -23,10 +23,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from mdiff_jax.constants import DT
 from mdiff_jax.sim import geometry, metrics
 from mdiff_jax.sim.route import SPACING
 
-DT = 0.1
 OFFSETS = (0.0, -1.0, 1.0)  # m, left positive
 SPEED_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2)
 FALLBACK_SPEED_LIMIT = 15.0
@@ -35,7 +35,7 @@ SCORED_STEPS = 40  # 4 s ...
 SCORED_STRIDE = 2  # ... sampled every 0.2 s: half the cost, and a proposal's 4 s are smooth enough for it
 SCORED_LANES = 20  # the nearest lanes the scorer's map holds
 CORRIDOR_MARGIN = 0.3  # m beyond the two half-widths within which an obstacle is in the ego's way
-REAR_AXLE_TO_FRONT = geometry.EGO_REAR_TO_CENTER + geometry.EGO_LENGTH / 2
+REAR_AXLE_TO_FRONT = geometry.EGO_REAR_AXLE_TO_CENTER + geometry.EGO_LENGTH / 2
 RED = 10  # the red light's channel of a lane point (x, y, dx, dy, left, right, green, yellow, red, unknown)
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "comfort": 2.0}
 CURVE_LATERAL_ACCEL = 3.0  # m/s^2 in curves, and the braking that gets the speed down before them:

@@ -69,7 +69,7 @@ def log_replay_at(fraction: float) -> Planner:
     the log's own future, but unlike log replay, which plans by the log's time, it never pulls a lagging ego ahead.
     It prices a speed change alone: what
     driving slower or faster costs a planner that otherwise drives as the log does (the reproduction's Table 3
-    reference; BUILD_NOTES, Results, session 17). Past the log's end the path goes on at the last logged velocity.
+    reference). Past the log's end the path goes on at the last logged velocity.
 
     Raises:
         ValueError: ``fraction`` is not positive.
@@ -268,7 +268,7 @@ def make_rollout(planner: Planner, *, data_config, current: int, num_steps: int 
 def sim_seconds_per_wall_second(planner: Planner, scn: Mapping, *, data_config, current: int,
                                 num_steps: int = NUM_STEPS, plan_interval: int = 1, reactive: bool = False,
                                 repeats: int = 1) -> dict:
-    """Benchmark (issue 6 item 7): simulated seconds per wall-clock second of a jitted batched rollout.
+    """Benchmark: simulated seconds per wall-clock second of a jitted batched rollout.
 
     Returns:
       {"sim_seconds_per_wall_second": per-scenario simulated time / wall time, "scenario_seconds_per_wall_second":

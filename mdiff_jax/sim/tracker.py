@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mdiff_jax.sim.geometry import EGO_WHEELBASE, wrap_angle
-
-DT = 0.1
+from mdiff_jax.constants import DT, EGO_WHEELBASE, wrap_angle
 Q_LONGITUDINAL = 10.0
 R_LONGITUDINAL = 1.0
 # [dev] nuPlan weighs the lateral error 1: its tracker then leaves a 90-degree junction turn at 4.5 m/s 0.6 m off the

@@ -10,6 +10,7 @@ import dataclasses
 
 import numpy as np
 
+from mdiff_jax.constants import MIN_SPEED_FOR_STEERING, STEERING_LIMIT, YAW_RATE_LIMIT
 from mdiff_jax.data.synthetic import clock, drivers, geometry, roads, traffic
 from mdiff_jax.data.synthetic.roads import Light, SectionKind
 from mdiff_jax.data.synthetic.traffic import AgentType
@@ -26,9 +27,6 @@ SIM_INTERSECTION_VERTICES = 8
 QUERY_RADIUS = 100.0  # m, lanes and route lanes within this of the ego
 MAX_VULNERABLE_NEIGHBOURS = 10  # pedestrians + bicycles among the neighbours, unless slots would stay empty
 DENSE_LANE_POINTS = 40  # samples per lane segment before resampling by arc length
-STEERING_LIMIT = 2 * np.pi / 3  # the reference's clip on the steering angle in ego_current_state
-YAW_RATE_LIMIT = 0.95
-MIN_SPEED_FOR_STEERING = 0.2
 
 
 @dataclasses.dataclass

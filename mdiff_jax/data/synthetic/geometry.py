@@ -9,10 +9,7 @@ import functools
 
 import numpy as np
 
-
-def wrap_angle(angle):
-    """Wraps angles to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+from mdiff_jax.constants import wrap_angle  # noqa: F401  (the one definition, used as geometry.wrap_angle)
 
 
 def arc_lengths(points: np.ndarray) -> np.ndarray:

@@ -39,6 +39,8 @@ import enum
 
 import numpy as np
 
+from mdiff_jax.constants import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WHEELBASE, EGO_WIDTH  # noqa: F401
+
 from mdiff_jax.data.synthetic import drivers, geometry, roads
 from mdiff_jax.data.synthetic.clock import DT, LOG_FUTURE_STEPS, LOG_PAST_STEPS, SIM_DURATION, WARMUP_STEPS
 from mdiff_jax.data.synthetic.roads import Light, SectionKind
@@ -67,11 +69,7 @@ BOX_LOOKAHEAD = 25.0  # m: vehicles closer than this to their stop line check th
 DILEMMA_DECEL = 6.0  # m/s^2: a driver who cannot clear a yellow before red stops if this suffices
 CROSSWALK_STOP_DECEL = 3.0  # m/s^2 a pedestrian assumes vehicles can brake with
 
-# The ego vehicle (nuPlan's Chrysler Pacifica): its reference point is the rear axle.
-EGO_WIDTH = 2.297
-EGO_LENGTH = 5.176
-EGO_REAR_AXLE_TO_CENTER = 1.461
-EGO_WHEELBASE = 3.089
+# The ego's bumpers from its reference point, the rear axle (mdiff_jax.constants).
 EGO_FRONT = EGO_LENGTH / 2 + EGO_REAR_AXLE_TO_CENTER  # rear axle -> front bumper
 EGO_REAR = EGO_LENGTH / 2 - EGO_REAR_AXLE_TO_CENTER  # rear axle -> rear bumper
 
