@@ -18,7 +18,9 @@ from pathlib import Path
 
 from absl import app, flags, logging
 
+from mdiff_jax.diffusion import guidance
 from mdiff_jax.eval import closed_loop_eval, failures, figures
+from mdiff_jax.training.metrics import write_evaluation_events
 from mdiff_jax.training.run_dir import load_model
 
 _MODE = flags.DEFINE_enum("mode", "closed_loop", ["closed_loop", "open_loop"],
@@ -36,6 +38,9 @@ _STEPS = flags.DEFINE_integer("steps", None, "simulated samples T (default: 149 
 _INTERVAL = flags.DEFINE_integer("plan_interval", 1, "planner call interval in 0.1 s steps (1 = 10 Hz, 5 = 0.5 s)")
 _BASELINES = flags.DEFINE_bool("baselines", True, "also score log replay and constant velocity")
 _SEED = flags.DEFINE_integer("seed", 0, "planner noise seed")
+_GUIDANCE = flags.DEFINE_string("guidance", None, "classifier guidance energies, e.g. collision+drivable "
+                                "(diffusion.guidance; default: the run's config, off unless it says otherwise)")
+_GUIDANCE_SCALE = flags.DEFINE_float("guidance_scale", None, "diffusion.guidance_scale (default: the run's config)")
 _LOG_REPLAY_AT = flags.DEFINE_list(
     "log_replay_fractions", [], "closed_loop: also the log's path driven at these fractions of the log's pace, "
     "e.g. 0.9,0.8 (what a speed change alone costs a planner that drives as the log does)")
@@ -51,6 +56,19 @@ def _fractions() -> tuple[float, ...]:
     return fractions
 
 
+def _with_sampler_flags(config):
+    """The run's config with --guidance / --guidance_scale applied (sampler options: the weights are unchanged)."""
+    if _GUIDANCE.value is not None:
+        config.diffusion.guidance = _GUIDANCE.value
+    if _GUIDANCE_SCALE.value is not None:
+        config.diffusion.guidance_scale = _GUIDANCE_SCALE.value
+    try:
+        guidance.parse_energies(str(config.diffusion.get("guidance", "")))
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+    return config
+
+
 def closed_loop_main():
     if (_WORKDIR.value is None) == (_RANDOM_INIT.value is None):
         raise app.UsageError("give exactly one of --workdir and --random_init_config")
@@ -58,6 +76,7 @@ def closed_loop_main():
         raise app.UsageError("--data and --out are required")
     fractions = _fractions()
     config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value, step=_STEP.value)
+    config = _with_sampler_flags(config)
     scenarios, paths = closed_loop_eval.load_scenarios(_DATA.value, _NUM.value)
     try:
         num_steps = closed_loop_eval.resolve_num_steps(scenarios, _STEPS.value)
@@ -72,6 +91,7 @@ def closed_loop_main():
     out = Path(_OUT.value)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
+    write_evaluation_events(out, result, workdir=_WORKDIR.value, step=_STEP.value)  # TensorBoard scalars beside it
     report = closed_loop_eval.markdown_report(result)
     out.with_suffix(".md").write_text(report)
     figure = out.with_name(out.stem + "_worst.png")
@@ -88,13 +108,15 @@ def open_loop_main():
         raise app.UsageError("give exactly one of --workdir and --random_init_config")
     if not _DATA.value or not _OUT.value:
         raise app.UsageError("--data and --out are required")
-    config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value)
+    config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value, step=_STEP.value)
+    config = _with_sampler_flags(config)
     dataset = SceneDataset(_DATA.value, config.data)
     result = open_loop.evaluate_open_loop(config, params, dataset, num=_NUM.value, batch_size=_BATCH.value,
                                           seed=_SEED.value)
     out = Path(_OUT.value)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
+    write_evaluation_events(out, result, workdir=_WORKDIR.value)  # TensorBoard scalars beside it
     out.with_suffix(".md").write_text(open_loop.table1_markdown(result))
     print(open_loop.table1_markdown(result))
 

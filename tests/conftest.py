@@ -70,3 +70,26 @@ def pytest_collection_modifyitems(items):
         return _LONGEST_FIRST.index(name) if name in _LONGEST_FIRST else len(_LONGEST_FIRST)
 
     items.sort(key=rank)  # stable: the order within each file is kept
+
+
+# The second CI stage installs every optional extra: there a skip means a part went untested, so it fails, except
+# where ../shared (the real-data fixtures, not in a clone) is absent, which `requires_shared` says.
+_REQUIRE_OPTIONAL = bool(os.environ.get("MDIFF_REQUIRE_OPTIONAL"))
+
+
+def _fail_if_optional_skipped(report) -> None:
+    if _REQUIRE_OPTIONAL and report.skipped and "(../shared)" not in str(report.longrepr):
+        report.outcome = "failed"
+        report.longrepr = f"skipped under MDIFF_REQUIRE_OPTIONAL=1: {report.longrepr}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_if_optional_skipped(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_if_optional_skipped(outcome.get_result())

@@ -1,6 +1,9 @@
-"""The scene loader: determinism, epochs without loss or repetition, resume, bad files, list files."""
+"""The scene loader: determinism, epochs without loss or repetition, resume, bad files, list files (text and
+Diffusion Planner's JSON ``--train_set_list``)."""
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 import pytest
@@ -8,7 +11,7 @@ import pytest
 from conftest import random_scene
 from mdiff_jax.data import io
 from mdiff_jax.data.io import SceneFileError
-from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, list_scene_files
+from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, SceneListError, list_scene_files
 
 
 def _make_dir(path, cfg, n):
@@ -121,3 +124,37 @@ def test_resume_exactly_at_an_epoch_end(tmp_path, small_cfg):
     assert full[1][1] == DataPosition(0, 4)
     with BatchIterator(ds, batch_size=2, seed=1, start=full[1][1]) as it:
         assert [_ids(b) for b, _ in _take(it, 2)] == [_ids(b) for b, _ in full[2:]]
+
+
+def test_json_train_set_list_as_the_reference_reads_it(tmp_path, small_cfg):
+    data = _make_dir(tmp_path / "npz", small_cfg, 4)
+    listing = tmp_path / "lists" / "diffusion_planner_training.json"  # kept apart from the data, as the reference's
+    listing.parent.mkdir()
+    listing.write_text(json.dumps(["scene_003.npz", "scene_001.npz", str(data / "scene_000.npz")]))
+    expected = ["scene_003.npz", "scene_001.npz", "scene_000.npz"]  # the list's order, not sorted
+    assert [p.name for p in list_scene_files(listing, root=data)] == expected
+    assert [p.name for p in list_scene_files(f"{data}:{listing}")] == expected  # one string, as config.data.dir
+    ds = SceneDataset(f"{data}:{listing}", small_cfg)
+    with BatchIterator(ds, batch_size=3, seed=0, shuffle=False, num_epochs=1) as it:
+        (batch, _), = list(it)
+    assert _ids(batch) == [3, 1, 0]
+    beside = data / "train.json"  # a list inside the data folder needs no folder
+    beside.write_text(json.dumps(["scene_002.npz"]))
+    assert [p.name for p in list_scene_files(beside)] == ["scene_002.npz"]
+
+
+@pytest.mark.parametrize("content, error, message", [
+    (None, FileNotFoundError, r"missing.json: no such list file"),
+    ("[\"scene_000.npz\", ", SceneListError, r"bad.json: not valid JSON"),
+    ('{"files": []}', SceneListError, r"bad.json: expected a JSON list of npz file names, got a dict"),
+    ('["scene_000.npz", 7]', SceneListError, r"bad.json: entry 1 is 7, expected an npz file name"),
+    ('["scene_000.npz", "scene_404.npz", "gone.npz"]', FileNotFoundError,
+     r"bad.json: entry 1 'scene_404.npz' -> .*npz/scene_404.npz: no such file \(1 more of the 3 entries missing\)"),
+])
+def test_json_list_errors_name_the_list_and_the_entry(tmp_path, small_cfg, content, error, message):
+    data = _make_dir(tmp_path / "npz", small_cfg, 1)
+    listing = tmp_path / ("missing.json" if content is None else "bad.json")
+    if content is not None:
+        listing.write_text(content)
+    with pytest.raises(error, match=message):
+        SceneDataset(listing, small_cfg, root=data)

@@ -301,11 +301,11 @@ def test_ego_invalid_and_too_short_windows_are_skipped_with_reasons(cfg):
     assert not scenes and [(s.step, s.reason) for s in skipped] == [(None, "too_short")]
 
 
-def test_short_past_is_padded_when_allowed(cfg):
+def test_short_past_is_padded_as_invalid_by_default(cfg):
     raw = make_scene("waymo", steps=91, current_time_index=10)  # Waymo Open Motion: 1.1 s past + 8 s future
-    _, scenes, skipped = _convert(raw, cfg)
+    _, scenes, skipped = _convert(raw, cfg, min_past_steps=cfg.time_len)  # the full 2 s asked for: none
     assert not scenes and skipped[0].reason == "too_short"
-    _, scenes, skipped = _convert(raw, cfg, min_past_steps=11)
+    _, scenes, skipped = _convert(raw, cfg)
     assert sorted(scenes) == [10] and not skipped
     scene = scenes[10]
     assert int(scene["meta_logged_past_steps"]) == 11
@@ -313,7 +313,12 @@ def test_short_past_is_padded_when_allowed(cfg):
     n = int(_valid_rows(scene["neighbor_agents_past"][:, -1]).sum())  # the late car is not there yet
     assert n == 4 and not scene["sim_agent_valid"][:, :10].any() and scene["sim_agent_valid"][:n, 10:].all()
     past = scene["neighbor_agents_past"]
-    np.testing.assert_array_equal(past[:, :10], np.broadcast_to(past[:, 10:11], past[:, :10].shape))
+    assert not past[:, :10].any()  # the 10 frames before the log: invalid, all zero as the format marks them
+    assert _valid_rows(past[:n, 10:].reshape(-1, 1, past.shape[-1])).all()  # the 11 logged ones: all observed
+    step = np.diff(past[:n, 10:, :2], axis=1) / 0.1  # the logged frames move as the logged velocities say
+    np.testing.assert_allclose(step, past[:n, 11:, 4:6], atol=0.05)
+    _, scenes, _ = _convert(raw, cfg, min_past_steps=5, stride=5)  # an explicit minimum admits more windows
+    assert sorted(scenes) == [5, 10] and int(scenes[5]["meta_logged_past_steps"]) == 6
 
 
 def test_other_rates_are_resampled(converted, cfg):
@@ -427,9 +432,9 @@ def test_real_scenes(real, cfg, name):
 def test_real_waymo_traffic_lights(cfg):
     folder = requires_shared("data", "scenarionet")
     src = sn.read_scenario(sn.load_source(folder / "waymo_2a1e44d405a6833f.pkl"), "waymo_2a1e")
-    written, skipped = sn.convert_scenario(src, cfg)
+    written, skipped = sn.convert_scenario(src, cfg, min_past_steps=cfg.time_len)
     assert not written and skipped[0].reason == "too_short"  # 1.1 s of past
-    written, skipped = sn.convert_scenario(src, cfg, min_past_steps=11)
+    written, skipped = sn.convert_scenario(src, cfg)  # by default the past before the log is padded
     assert [c for c, _ in written] == [10] and not skipped
     scene = written[0][1]
     controlled = [src.lanes.ids.index(lane) for lane in ("272", "316", "317", "321")]  # LANE_STATE_STOP from step 6

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import logging
 import queue
 import threading
@@ -22,18 +23,72 @@ from mdiff_jax.data.io import SceneFileError, load_scene
 from mdiff_jax.data.scene import SCENE_KEYS, stack_scenes
 
 
-def list_scene_files(source) -> list[Path]:
-    """The sorted scene files of a directory (``*.npz``), or the paths listed in a text file (one per line).
+class SceneListError(ValueError):
+    """A scene list file is unreadable or holds something other than scene file names (the message names both)."""
 
-    Relative paths in a list file are taken relative to the list file's folder; blank lines and lines starting with
-    ``#`` are ignored.
+
+def _list_entries(listing: Path) -> list:
+    """The raw entries of a list file: a JSON list (``*.json``) or one path a line (``#`` comments, blanks skipped)."""
+    try:
+        text = listing.read_text()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{listing}: no such list file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneListError(f"{listing}: unreadable list file ({type(e).__name__}: {e})") from e
+    if listing.suffix.lower() != ".json":
+        return [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.strip().startswith("#")]
+    try:
+        entries = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SceneListError(f"{listing}: not valid JSON ({e})") from None
+    if not isinstance(entries, list):
+        raise SceneListError(f"{listing}: expected a JSON list of npz file names, got a {type(entries).__name__}")
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, str) or not entry.strip():
+            raise SceneListError(f"{listing}: entry {i} is {entry!r}, expected an npz file name")
+    return entries
+
+
+def _split_list_source(source: str) -> tuple[Path, Path | None]:
+    """``FOLDER:LIST.json`` -> (list, folder); anything else -> (path, None)."""
+    folder, sep, listing = source.rpartition(":")
+    if sep and folder and listing.lower().endswith(".json") and not Path(source).exists():
+        return Path(listing), Path(folder)
+    return Path(source), None
+
+
+def list_scene_files(source, root=None) -> list[Path]:
+    """The scene files of a data source, in a fixed order.
+
+    Args:
+      source: one of
+        * a directory: its ``*.npz`` files, sorted;
+        * a JSON list of npz file names (Diffusion Planner's ``--train_set_list``), order kept; relative names are
+          taken in ``root`` (the reference's ``--train_set`` folder), by default the list's own folder;
+        * ``FOLDER:LIST.json``: the same list with ``root = FOLDER`` (one string, for ``config.data.dir``);
+        * a text list file: one path a line, relative paths from the list's folder (or ``root``); blank lines and
+          lines starting with ``#`` are ignored.
+      root: the folder that relative list entries are taken in (lists only).
+
+    Raises:
+      FileNotFoundError: the source, or a listed file, does not exist (naming the list, the entry and its path).
+      SceneListError: a list file is unreadable or not a list of file names.
     """
+    if isinstance(source, str):
+        source, folder = _split_list_source(source)
+        root = folder if root is None else root
     source = Path(source)
     if source.is_dir():
         files = sorted(source.glob("*.npz"))
-    elif source.is_file():
-        lines = [ln.strip() for ln in source.read_text().splitlines()]
-        files = [Path(ln) if Path(ln).is_absolute() else source.parent / ln for ln in lines if ln and ln[0] != "#"]
+    elif source.is_file() or source.suffix.lower() == ".json":
+        base = Path(root) if root is not None else source.parent
+        entries = _list_entries(source)
+        files = [Path(e) if Path(e).is_absolute() else base / e for e in entries]
+        missing = [i for i, f in enumerate(files) if not f.is_file()]
+        if missing:
+            i = missing[0]
+            more = f" ({len(missing) - 1} more of the {len(files)} entries missing)" if len(missing) > 1 else ""
+            raise FileNotFoundError(f"{source}: entry {i} '{entries[i]}' -> {files[i]}: no such file{more}")
     else:
         raise FileNotFoundError(f"{source}: no such directory or list file")
     if not files:
@@ -53,17 +108,19 @@ class SceneDataset:
     """An index of scene files, read on demand.
 
     Args:
-      source: a directory of ``*.npz`` files, a list file, or a sequence of paths.
+      source: a directory of ``*.npz`` files, a list file (JSON or text, see :func:`list_scene_files`), or a
+        sequence of paths.
       data_config: ``config.data``; every file is validated against it.
       skip_bad: False (default) raises on the first bad file; True skips bad files, logs a warning naming each, and
         records them in :attr:`skipped` (path -> reason) so they are reported, never silently dropped.
       keys: the scene keys to read.
       extra_prefixes: extra key prefixes to return as well (e.g. ``("sim_",)``).
+      root: the folder relative entries of a list file are taken in (default: the list's folder).
     """
 
-    def __init__(self, source, data_config, skip_bad: bool = False, keys=SCENE_KEYS, extra_prefixes=()):
+    def __init__(self, source, data_config, skip_bad: bool = False, keys=SCENE_KEYS, extra_prefixes=(), root=None):
         if isinstance(source, (str, Path)):
-            self.files = list_scene_files(source)
+            self.files = list_scene_files(source, root)
         else:
             self.files = [Path(p) for p in source]
         self.data_config = data_config

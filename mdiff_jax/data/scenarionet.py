@@ -52,9 +52,22 @@ steps), so ``experiments.evaluate`` runs on converted scenes. Where the sources 
   Waymo's roadblock. nuScenes (no topology) thus gets the lanes its ego drove along, linked by the inferred
   successors. Beyond the end of the log the route is unknown (nuPlan's mission goal has no counterpart).
   Roadblocks (``sim_lane_roadblock``): lanes joined by left / right neighbour links.
+* **Impossible frames** (:mod:`mdiff_jax.data.glitches`): every vehicle, pedestrian and cyclist track (the ego's
+  too) is checked at 10 Hz, before velocities are derived, for frames needing an acceleration, yaw rate or speed
+  beyond set limits. Runs of one or two such frames are interpolated from their neighbours; longer runs drop the
+  windows that hold them where they are the ego's, and are marked unobserved where they are another agent's. Every
+  run is recorded in :attr:`SourceScene.glitches` (track, field, steps, value) and logged.
+* **Short history**: a window needs the full ``time_len`` past, except at the source's own ``current_time_index``
+  (Waymo's 1.1 s of history), which is always admitted (:func:`min_past_frames`; ``min_past_steps`` overrides).
+  Frames before the log are all zero in ``neighbor_agents_past``: invalid, as the reference marks missing steps.
+* **Sources**: scene pickles, folders of them, and ScenarioNet databases (``dataset_summary.pkl`` and
+  ``dataset_mapping.pkl``, scenes in worker subfolders) read through their summary and mapping
+  (:func:`source_files`).
 * **Skipped windows** (:class:`Skip`) carry a reason: ``too_short`` (the file has no window with the past and
-  future asked for), ``ego_invalid`` (the ego is unobserved at some step of the window), ``no_lanes`` (no lane within
-  100 m of the ego); whole files fail as ``unreadable`` or ``bad_format`` (naming what is missing).
+  future asked for), ``ego_invalid`` (the ego is unobserved at some step of the window), ``glitch`` (the ego has
+  impossible frames too many to repair in the window), ``no_lanes`` (no lane within 100 m of the ego),
+  ``invalid_scene`` (the converted window fails the data config's checks); whole files fail as ``unreadable`` or
+  ``bad_format`` (naming what is missing).
 """
 
 from __future__ import annotations
@@ -68,7 +81,7 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import savgol_filter
 
-from mdiff_jax.data import io
+from mdiff_jax.data import glitches, io
 from mdiff_jax.data.synthetic import geometry
 from mdiff_jax.data.synthetic.assembly import (
     QUERY_RADIUS,
@@ -126,7 +139,7 @@ _EGO_AT_REAR_AXLE = frozenset({"nuscenes"})
 # Sources whose lane speed limits are placeholders (ScenarioNet's nuScenes converter: 100 km/h on connectors).
 _NO_SPEED_LIMITS = frozenset({"nuscenes"})
 
-SKIP_REASONS = ("too_short", "ego_invalid", "no_lanes")
+SKIP_REASONS = ("too_short", "ego_invalid", "glitch", "no_lanes", "invalid_scene")
 FILE_FAILURES = ("unreadable", "bad_format")
 
 
@@ -241,6 +254,8 @@ class SourceScene:
     lights: np.ndarray  # [L, T] int8 state of each lane's light (UNKNOWN without one)
     crosswalks: list[np.ndarray]
     unsupported_types: dict[str, int]
+    glitches: list = dataclasses.field(default_factory=list)  # glitches.Glitch records, repaired or dropped
+    ego_dropped: np.ndarray | None = None  # [T] ego frames of impossible runs too long to repair
 
     @property
     def num_steps(self) -> int:
@@ -537,8 +552,11 @@ def _resample_tracks(ts: np.ndarray, arrays: dict, dt: float = DT) -> tuple[np.n
     return grid, out
 
 
-def read_scenario(raw: Mapping, name: str = "<memory>") -> SourceScene:
+def read_scenario(raw: Mapping, name: str = "<memory>", check_kinematics: bool = True) -> SourceScene:
     """A ScenarioNet scene dict -> :class:`SourceScene` (10 Hz, uniform dtypes and shapes).
+
+    ``check_kinematics``: find physically impossible frames in every track and repair or drop them
+    (:mod:`mdiff_jax.data.glitches`); False keeps the log as it is.
 
     Raises:
       ScenarioFormatError: a required field (``metadata.sdc_id``, ``tracks``, the ego track, positions) is missing
@@ -567,6 +585,45 @@ def read_scenario(raw: Mapping, name: str = "<memory>") -> SourceScene:
     if not source_dt > 0:
         raise ScenarioFormatError(f"metadata.ts is not increasing (median step {source_dt})")
 
+    arrays, kind, static_type, unsupported, has_velocity = _read_tracks(by_id, ids, str(sdc), ego_arrays, source_dt)
+    valid = arrays["valid"]
+    lanes, crosswalks = read_map(raw.get("map_features") or {}, dataset)
+    lights = _read_lights(raw.get("dynamic_map_states") or {}, lanes, steps)
+    anchor = meta.get("current_time_index")
+    if abs(source_dt - DT) > RATE_TOLERANCE * DT:
+        arrays["lights"] = lights
+        anchor_time = ts[int(anchor)] if anchor is not None and 0 <= int(anchor) < steps else None
+        grid, arrays = _resample_tracks(ts, arrays)
+        lights = arrays.pop("lights")
+        valid = arrays["valid"]
+        anchor = None if anchor_time is None else int(round((anchor_time - grid[0]) / DT))
+        steps = len(grid)
+    elif anchor is not None:
+        anchor = int(anchor)
+
+    e = ids.index(str(sdc))
+    xy, heading, velocity, valid, derived, check = _checked_kinematics(name, ids, e, arrays, valid, np.array(kind),
+                                                                       np.array(has_velocity), check_kinematics)
+    size = np.stack([arrays["width"], arrays["length"]], -1)
+
+    at_centre = dataset not in _EGO_AT_REAR_AXLE
+    xy[e], velocity[e], accel, yaw_rate, ego_size = _ego_kinematics(xy[e], heading[e], velocity[e], valid[e], size[e],
+                                                                    at_centre)
+    return SourceScene(
+        name=name, dataset=dataset, map_name=str(meta.get("map") or dataset), scenario_id=str(
+            meta.get("scenario_id", meta.get("id", raw.get("id", name)))),
+        source_dt=source_dt, anchor=anchor, ego=e, ids=ids, kind=np.array(kind, np.int64),
+        static_type=np.array(static_type, np.int64), xy=xy, heading=heading, velocity=velocity, valid=valid,
+        size=size, ego_accel=accel, ego_yaw_rate=yaw_rate, ego_size=ego_size, velocity_derived=derived, lanes=lanes,
+        lights=lights, crosswalks=crosswalks, unsupported_types=unsupported, glitches=check.glitches,
+        ego_dropped=check.dropped[e].copy(),
+    )
+
+
+def _read_tracks(by_id: Mapping, ids: list[str], sdc: str, ego_arrays: dict, source_dt: float):
+    """Every track as [N, T] arrays (missing velocities from the positions, missing headings from the motion):
+    (arrays, kind, static_type, unsupported type counts, has_velocity)."""
+    steps = ego_arrays["xy"].shape[0]
     kind, static_type, unsupported = [], [], {}
     rows = {k: [] for k in ("xy", "heading", "velocity", "valid", "width", "length")}
     has_velocity = []
@@ -574,13 +631,13 @@ def read_scenario(raw: Mapping, name: str = "<memory>") -> SourceScene:
         track = by_id[tid]
         t = str(track.get("type", "UNSET")).upper()
         k = _AGENT_TYPES.get(t, STATIC if t in _STATIC_TYPES or "SIGN" in t else -1)
-        if tid == str(sdc):
+        if tid == sdc:
             k = VEHICLE
         if k < 0:
             unsupported[t] = unsupported.get(t, 0) + 1
         kind.append(k)
         static_type.append(_STATIC_TYPES.get(t, CZONE_SIGN if "SIGN" in t else GENERIC) if k == STATIC else -1)
-        a = ego_arrays if tid == str(sdc) else _track_arrays(track, tid, steps)
+        a = ego_arrays if tid == sdc else _track_arrays(track, tid, steps)
         rows["xy"].append(a["xy"])
         rows["valid"].append(a["valid"])
         has_velocity.append(a["velocity"] is not None)
@@ -603,11 +660,14 @@ def read_scenario(raw: Mapping, name: str = "<memory>") -> SourceScene:
         known = np.where(np.isfinite(heading[n]), heading[n], motion)
         last = np.maximum.accumulate(np.where(np.isfinite(known), np.arange(steps), 0))  # hold the last known one
         heading[n] = np.where(np.isfinite(known[last]), known[last], 0.0)
+    return arrays, kind, static_type, unsupported, has_velocity
 
-    lanes, crosswalks = read_map(raw.get("map_features") or {}, dataset)
+
+def _read_lights(dynamic: Mapping, lanes: Lanes, steps: int) -> np.ndarray:
+    """[L, T] int8 state of each lane's traffic light (UNKNOWN without one)."""
     lane_index = {fid: n for n, fid in enumerate(lanes.ids)}
     lights = np.full((len(lanes), steps), UNKNOWN, np.int8)
-    for lid, light in (raw.get("dynamic_map_states") or {}).items():
+    for lid, light in dynamic.items():
         lane = str(light.get("lane", lid))
         states = (light.get("state") or {}).get("object_state")
         if lane not in lane_index or states is None or len(states) != steps:
@@ -615,51 +675,56 @@ def read_scenario(raw: Mapping, name: str = "<memory>") -> SourceScene:
         code = np.array([_light_state(s) for s in states], np.int8)
         row = lane_index[lane]
         lights[row] = np.where(lights[row] == UNKNOWN, code, lights[row])
+    return lights
 
-    anchor = meta.get("current_time_index")
-    if abs(source_dt - DT) > RATE_TOLERANCE * DT:
-        arrays["lights"] = lights
-        anchor_time = ts[int(anchor)] if anchor is not None and 0 <= int(anchor) < steps else None
-        grid, arrays = _resample_tracks(ts, arrays)
-        lights = arrays.pop("lights")
-        valid = arrays["valid"]
-        anchor = None if anchor_time is None else int(round((anchor_time - grid[0]) / DT))
-        steps = len(grid)
-    elif anchor is not None:
-        anchor = int(anchor)
 
+def _checked_kinematics(name, ids, e, arrays, valid, kind, logged, check_kinematics):
+    """Impossible frames repaired or dropped (the ego's are only marked, in ``check.dropped``), then derived velocities
+    re-derived: (xy, heading, velocity, valid, velocities derived?, glitches.CheckResult)."""
     xy, heading, velocity = arrays["xy"], arrays["heading"], arrays["velocity"]
-    logged = np.array(has_velocity)
     derived = bool(logged.any()) and _velocities_are_derived(xy[logged], velocity[logged], valid[logged], DT)
+    check = glitches.CheckResult(xy, heading, velocity, np.zeros_like(valid), [])
+    if check_kinematics:
+        check = glitches.check_tracks(ids, xy, heading, velocity, valid, kind, logged & (not derived), DT)
+        _log_glitches(name, check.glitches, ids[e])
+        xy, heading, velocity = check.xy, check.heading, check.velocity
+        others = np.arange(len(ids)) != e
+        valid = valid & ~(check.dropped & others[:, None])  # other agents: unobserved where not repairable
     for n in range(len(ids)):
         if derived or not logged[n]:
             velocity[n] = smooth_derivative(xy[n], valid[n], VELOCITY_WINDOW)
-    heading = geometry.wrap_angle(np.where(valid, heading, 0.0))
-    size = np.stack([arrays["width"], arrays["length"]], -1)
+    return xy, geometry.wrap_angle(np.where(valid, heading, 0.0)), velocity, valid, derived, check
 
-    # The ego: rear axle, its velocity, acceleration and yaw rate.
-    e = ids.index(str(sdc))
-    ego_valid = valid[e]
-    yaw_rate = smooth_derivative(np.unwrap(heading[e]), ego_valid, VELOCITY_WINDOW)
-    if dataset not in _EGO_AT_REAR_AXLE:
-        direction = np.stack([np.cos(heading[e]), np.sin(heading[e])], -1)
-        normal = np.stack([-np.sin(heading[e]), np.cos(heading[e])], -1)
-        xy[e] = np.where(ego_valid[:, None], xy[e] - EGO_REAR_AXLE_TO_CENTER * direction, 0.0)
+
+def _ego_kinematics(xy, heading, velocity, valid, size, at_centre: bool):
+    """The ego's rear-axle position and velocity (moved back from the box centre if ``at_centre``), acceleration,
+    yaw rate and logged (width, length)."""
+    yaw_rate = smooth_derivative(np.unwrap(heading), valid, VELOCITY_WINDOW)
+    if at_centre:
+        direction = np.stack([np.cos(heading), np.sin(heading)], -1)
+        normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
+        xy = np.where(valid[:, None], xy - EGO_REAR_AXLE_TO_CENTER * direction, 0.0)
         turning = EGO_REAR_AXLE_TO_CENTER * yaw_rate[:, None] * normal  # the centre also moves with the yaw rate
-        velocity[e] = np.where(ego_valid[:, None], velocity[e] - turning, 0.0)
-    accel = smooth_derivative(velocity[e], ego_valid, ACCEL_WINDOW)
-    valid_sizes = size[e][ego_valid] if ego_valid.any() else size[e]
+        velocity = np.where(valid[:, None], velocity - turning, 0.0)
+    accel = smooth_derivative(velocity, valid, ACCEL_WINDOW)
+    valid_sizes = size[valid] if valid.any() else size
     ego_w, ego_l = np.median(valid_sizes, axis=0)
     ego_size = (float(min(ego_w, ego_l)), float(max(ego_w, ego_l)))  # nuScenes' converter swaps the ego's
+    return xy, velocity, accel, yaw_rate, ego_size
 
-    return SourceScene(
-        name=name, dataset=dataset, map_name=str(meta.get("map") or dataset), scenario_id=str(
-            meta.get("scenario_id", meta.get("id", raw.get("id", name)))),
-        source_dt=source_dt, anchor=anchor, ego=e, ids=ids, kind=np.array(kind, np.int64),
-        static_type=np.array(static_type, np.int64), xy=xy, heading=heading, velocity=velocity, valid=valid,
-        size=size, ego_accel=accel, ego_yaw_rate=yaw_rate, ego_size=ego_size, velocity_derived=derived, lanes=lanes,
-        lights=lights, crosswalks=crosswalks, unsupported_types=unsupported,
-    )
+
+def _log_glitches(name: str, found: Sequence[glitches.Glitch], ego: str) -> None:
+    """One warning per ego glitch, one line of counts (by field and action) for the other agents' glitches."""
+    counts: dict[str, int] = {}
+    for g in found:
+        if g.track == ego:
+            log.warning("%s: the ego's %s", name, g.describe())
+        else:
+            key = f"{g.field} {g.action}"
+            counts[key] = counts.get(key, 0) + g.frames
+    if counts:
+        log.warning("%s: other agents' impossible frames: %s", name,
+                    ", ".join(f"{key} {n}" for key, n in sorted(counts.items())))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -768,15 +833,24 @@ def _bridge(lanes: Lanes, start: int, goal: int) -> list[int]:
 # Windows.
 
 
+def min_past_frames(data_config, min_past_steps: int | None = None, anchor: int | None = None) -> int:
+    """Logged past frames (current included) a window needs: ``min_past_steps`` if given, else the full
+    ``time_len``, except that the source's own current step (``current_time_index``: Waymo's 1.1 s of history) is
+    always admitted."""
+    if min_past_steps is not None:
+        return min_past_steps
+    return data_config.time_len if anchor is None else max(1, min(data_config.time_len, anchor + 1))
+
+
 def window_starts(num_steps: int, data_config, stride: int, sim_future: int, min_past_steps: int | None = None,
                   anchor: int | None = None) -> list[int]:
     """Current steps of the windows of a log of ``num_steps`` 10 Hz steps.
 
     Windows sit on the grid ``anchor + k * stride`` (anchor: the source's current_time_index, else ``time_len - 1``)
-    and need ``min_past_steps`` logged past frames (default ``time_len``: the full 2 s; fewer are padded as the
-    reference pads agents first seen later) and ``max(future_len, sim_future)`` future steps.
+    and need :func:`min_past_frames` logged past frames (the frames before the log are padded as invalid, zeros)
+    and ``max(future_len, sim_future)`` future steps.
     """
-    past = data_config.time_len if min_past_steps is None else min_past_steps
+    past = min_past_frames(data_config, min_past_steps, anchor)
     future = max(data_config.future_len, sim_future)
     anchor = data_config.time_len - 1 if anchor is None else anchor
     first = anchor - ((anchor - (past - 1)) // stride) * stride
@@ -805,6 +879,8 @@ def convert_window(src: SourceScene, route: Sequence[int], current: int, data_co
     if missing.any():
         k = int(np.argmax(missing))
         raise SkipWindow("ego_invalid", f"ego unobserved at window step {k} (source step {int(idx[k])})")
+    if src.ego_dropped is not None and (present & src.ego_dropped[idx]).any():
+        raise SkipWindow("glitch", _ego_glitch_detail(src, idx[present]))
 
     frame = EgoFrame(src.xy[e, current], float(src.heading[e, current]))
     ego = {
@@ -838,6 +914,7 @@ def convert_window(src: SourceScene, route: Sequence[int], current: int, data_co
     one_hot = np.broadcast_to(np.eye(3)[kind[chosen]][:, None, :], h.shape + (3,))
     past_rows = np.concatenate([xy[rows, frames], np.cos(h)[..., None], np.sin(h)[..., None], velocity[rows, frames],
                                 sizes, one_hot], -1)
+    past_rows = np.where(present[:tl, None], past_rows, 0.0)  # before the log: invalid, all zero
     scene["neighbor_agents_past"] = padded(past_rows.reshape(len(chosen), tl, c.agent_state_dim), c.agent_num)
     future_rows = np.concatenate([xy[chosen, future], heading[chosen, future][..., None]], -1)
     future_rows = np.where(valid[chosen, future][..., None], future_rows, 0.0)
@@ -879,6 +956,15 @@ def convert_window(src: SourceScene, route: Sequence[int], current: int, data_co
     scene["meta_velocity_derived"] = np.bool_(src.velocity_derived)
     scene["meta_ego_logged_size"] = np.array(src.ego_size, np.float32)
     return scene
+
+
+def _ego_glitch_detail(src: SourceScene, steps: np.ndarray) -> str:
+    """Names the ego's unrepairable glitches among the source steps ``steps``."""
+    lo, hi = int(steps.min()), int(steps.max())
+    found = [g.describe() for g in src.glitches
+             if g.track == src.ids[src.ego] and g.action == "dropped" and g.start <= hi and g.end >= lo]
+    return "the ego's " + "; ".join(found) + f" (not isolated: more than {glitches.MAX_REPAIR_FRAMES} frames, " \
+        f"window steps {lo}-{hi})"
 
 
 def _sizes(size: np.ndarray, valid: np.ndarray, now: int) -> np.ndarray:
@@ -1020,7 +1106,7 @@ def convert_scenario(src: SourceScene, data_config, stride: int = 10, sim_future
         raise ValueError(f"sim_future={sim_future} is shorter than future_len={data_config.future_len}")
     starts = window_starts(src.num_steps, data_config, stride, sim_future, min_past_steps, src.anchor)
     if not starts:
-        past = data_config.time_len if min_past_steps is None else min_past_steps
+        past = min_past_frames(data_config, min_past_steps, src.anchor)
         need = past + max(data_config.future_len, sim_future)
         return [], [Skip(None, "too_short", f"{src.num_steps} steps at 10 Hz (current_time_index "
                                             f"{src.anchor}); a window needs {need} ({past} past incl. the current "
@@ -1048,20 +1134,45 @@ def load_source(path) -> dict:
 
 @dataclasses.dataclass
 class FileReport:
+    """What became of one source file: windows kept (and written), dropped with reasons, frames repaired."""
+
     path: str
-    written: list[str] = dataclasses.field(default_factory=list)
+    written: list[str] = dataclasses.field(default_factory=list)  # npz paths (none when only validating)
     skipped: list[Skip] = dataclasses.field(default_factory=list)
     failure: str | None = None  # one of FILE_FAILURES
     detail: str = ""
+    dataset: str = ""
+    steps: int = 0  # at 10 Hz
+    kept: list[int] = dataclasses.field(default_factory=list)  # current steps of the windows kept
+    short_past: int = 0  # kept windows whose past starts before the log (padded as invalid)
+    ego: str = ""
+    glitches: list = dataclasses.field(default_factory=list)  # glitches.Glitch
+
+    def frame_counts(self, action: str) -> dict[str, dict[str, int]]:
+        """Frames repaired or dropped (``action``), for the ego and the other agents, by field."""
+        out = {"ego": {}, "others": {}}
+        for g in self.glitches:
+            if g.action == action:
+                who = out["ego" if g.track == self.ego else "others"]
+                who[g.field] = who.get(g.field, 0) + g.frames
+        return out
 
     def as_dict(self) -> dict:
-        return {"path": self.path, "written": len(self.written), "failure": self.failure, "detail": self.detail,
-                "skipped": [dataclasses.asdict(s) for s in self.skipped]}
+        return {"path": self.path, "scene": Path(self.path).name, "dataset": self.dataset, "steps": self.steps,
+                "written": len(self.written), "kept": self.kept, "short_past_windows": self.short_past,
+                "failure": self.failure, "detail": self.detail,
+                "skipped": [dataclasses.asdict(s) for s in self.skipped],
+                "frames_repaired": self.frame_counts("repaired"), "frames_dropped": self.frame_counts("dropped"),
+                "glitches": [dict(dataclasses.asdict(g), description=g.describe()) for g in self.glitches]}
 
 
 def convert_file(path, out_dir, data_config, stride: int = 10, sim_future: int | None = None,
-                 min_past_steps: int | None = None, compress: bool = True) -> FileReport:
-    """Converts one ScenarioNet pickle into ``out_dir``; every skipped window is logged and reported."""
+                 min_past_steps: int | None = None, compress: bool = True, write: bool = True) -> FileReport:
+    """Converts one ScenarioNet pickle into ``out_dir``; every skipped window is logged and reported.
+
+    ``write=False`` validates only: every window is converted and checked against the data config, nothing is
+    written (``out_dir`` may be None).
+    """
     path = Path(path)
     report = FileReport(str(path))
     try:
@@ -1076,24 +1187,88 @@ def convert_file(path, out_dir, data_config, stride: int = 10, sim_future: int |
         report.failure, report.detail = "bad_format", str(e)
         log.warning("%s: %s", path, e)
         return report
+    report.dataset, report.steps = src.dataset, src.num_steps
+    report.ego, report.glitches = src.ids[src.ego], src.glitches
     written, report.skipped = convert_scenario(src, data_config, stride, sim_future, min_past_steps)
+    for current, scene in written:
+        try:
+            if write:
+                target = Path(out_dir) / scene_file_name(scene)
+                io.save_scene(target, scene, data_config, compress=compress)
+                report.written.append(str(target))
+            else:
+                io.validate_scene(scene, data_config, scene_file_name(scene))
+        except io.SceneFileError as e:
+            report.skipped.append(Skip(current, "invalid_scene", str(e)))
+            continue
+        report.kept.append(current)
+        report.short_past += int(scene["meta_logged_past_steps"]) < data_config.time_len
+    report.skipped.sort(key=lambda skip: -1 if skip.step is None else skip.step)
     for skip in report.skipped:
         where = "whole file" if skip.step is None else f"window at step {skip.step}"
         log.warning("%s: %s skipped (%s: %s)", path.name, where, skip.reason, skip.detail)
-    for _, scene in written:
-        target = Path(out_dir) / scene_file_name(scene)
-        io.save_scene(target, scene, data_config, compress=compress)
-        report.written.append(str(target))
     return report
 
 
+SUMMARY_FILE = "dataset_summary.pkl"  # ScenarioNet database: scene file name -> metadata dict
+MAPPING_FILE = "dataset_mapping.pkl"  # scene file name -> folder holding it, relative to the database
+
+
+class DatabaseError(ValueError):
+    """A ScenarioNet database's summary or mapping is unreadable or inconsistent (the message names the file)."""
+
+
+def _load_index(path: Path) -> Mapping:
+    try:
+        value = load_source(path)
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError) as e:
+        raise DatabaseError(f"{path}: unreadable ({type(e).__name__}: {e})") from e
+    if not isinstance(value, Mapping):
+        raise DatabaseError(f"{path}: expected a dict keyed by scene file name, got {type(value).__name__}")
+    return value
+
+
+def database_files(folder) -> list[Path]:
+    """The scene files of a ScenarioNet database directory, in its summary's order.
+
+    ScenarioNet writes ``dataset_summary.pkl`` (scene file name -> metadata) and ``dataset_mapping.pkl`` (scene
+    file name -> the folder holding it, relative to the database: ``""`` for the database itself, a worker
+    subfolder such as ``nuscenes_0`` for converted or merged ones). Without a mapping every scene lies beside the
+    summary (ScenarioNet's own fallback).
+
+    Raises:
+      DatabaseError: the summary or mapping is unreadable, or a summary entry has no mapping entry.
+      FileNotFoundError: a listed scene file does not exist (naming the entry and the path looked at).
+    """
+    folder = Path(folder)
+    summary = _load_index(folder / SUMMARY_FILE)
+    mapping = _load_index(folder / MAPPING_FILE) if (folder / MAPPING_FILE).exists() else {}
+    files, missing = [], []
+    for name in summary:
+        if mapping and name not in mapping:
+            raise DatabaseError(f"{folder / MAPPING_FILE}: no entry for '{name}' (listed in {SUMMARY_FILE})")
+        path = folder / str(mapping.get(name, "")) / str(name)
+        files.append(path)
+        if not path.is_file():
+            missing.append((name, path))
+    if missing:
+        (name, path), more = missing[0], len(missing) - 1
+        extra = f" ({more} more of the {len(files)} entries missing)" if more else ""
+        raise FileNotFoundError(f"{folder / SUMMARY_FILE}: entry '{name}' -> {path}: no such file{extra}")
+    return files
+
+
 def source_files(sources: Iterable) -> list[Path]:
-    """The ``*.pkl`` files of the given files and directories (directories: sorted, not recursive)."""
+    """The scene pickles of the given sources: files; ScenarioNet databases (a directory with
+    ``dataset_summary.pkl``, read through its summary and mapping); other directories' ``*.pkl`` (sorted, not
+    recursive)."""
     files = []
     for source in sources:
         source = Path(source)
-        if source.is_dir():
-            files += sorted(source.glob("*.pkl"))
+        if source.is_dir() and (source / SUMMARY_FILE).is_file():
+            files += database_files(source)
+        elif source.is_dir():
+            files += sorted(p for p in source.glob("*.pkl") if p.name not in (SUMMARY_FILE, MAPPING_FILE))
         elif source.exists():
             files.append(source)
         else:
@@ -1102,15 +1277,24 @@ def source_files(sources: Iterable) -> list[Path]:
 
 
 def summarize(reports: Sequence[FileReport]) -> dict:
-    """Counts over files: written windows, skipped windows by reason, failed files by reason."""
+    """Counts over files: windows kept / written, skipped windows by reason, failed files by reason, frames
+    repaired and dropped (ego and other agents, by field), kept windows with a short past."""
     by_reason = {r: 0 for r in SKIP_REASONS}
     failures = {r: 0 for r in FILE_FAILURES}
+    frames = {action: {"ego": {}, "others": {}} for action in ("repaired", "dropped")}
     for report in reports:
         for skip in report.skipped:
             by_reason[skip.reason] += 1
         if report.failure:
             failures[report.failure] += 1
-    return {"files": len(reports), "files_converted": sum(1 for r in reports if r.written),
+        for action, total in frames.items():
+            for who, counts in report.frame_counts(action).items():
+                for field, n in counts.items():
+                    total[who][field] = total[who].get(field, 0) + n
+    return {"files": len(reports), "files_converted": sum(1 for r in reports if r.kept),
             "files_failed": sum(failures.values()), "failed_by_reason": failures,
+            "windows_kept": sum(len(r.kept) for r in reports),
             "windows_written": sum(len(r.written) for r in reports),
-            "windows_skipped": sum(by_reason.values()), "skipped_by_reason": by_reason}
+            "windows_skipped": sum(by_reason.values()), "skipped_by_reason": by_reason,
+            "windows_short_past": sum(r.short_past for r in reports),
+            "frames_repaired": frames["repaired"], "frames_dropped": frames["dropped"]}

@@ -7,10 +7,11 @@ All arrays are in the scenario's fixed frame (the ego frame at the log's current
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Iterable, Mapping
 
 import numpy as np
+
+from mdiff_jax.data.loader import list_scene_files
 
 SIM_KEYS = (
     "sim_ego_state", "sim_agent_state", "sim_agent_valid", "sim_agent_size", "sim_agent_type", "sim_agent_static_type",
@@ -67,8 +68,9 @@ def stack(scenarios: Iterable[Mapping]) -> dict:
 
 
 def load_dir(data_dir, num: int | None = None) -> tuple[list[dict], list[str]]:
-    """Reads up to ``num`` scene npz files (sorted) from ``data_dir``: (raw scene dicts, paths)."""
-    paths = sorted(str(p) for p in Path(data_dir).glob("*.npz"))[:num]
+    """Reads up to ``num`` scene npz files from ``data_dir`` (a folder, sorted, or a file list as
+    ``data.loader.list_scene_files`` reads it): (raw scene dicts, paths)."""
+    paths = [str(p) for p in list_scene_files(data_dir)][:num]
     if not paths:
         raise FileNotFoundError(f"no .npz scene files in {data_dir}")
     return load_files(paths), paths
