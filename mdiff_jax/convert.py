@@ -32,13 +32,13 @@ from flax import traverse_util
 
 from mdiff_jax.model import network
 
-# Our top-level subtrees and the PyTorch prefixes they come from.
+# The naming rules of :func:`reference_name_table`: our top-level subtrees and the PyTorch prefixes they come from,
 _PREFIXES = (
     (("encoder",), "encoder.encoder."),
     (("decoder", "trunk"), "decoder.decoder.dit."),
     (("decoder", "heads"), "decoder.decoder.dit.final_layer."),
 )
-# Leaf name -> (PyTorch leaf name, transposed?, part index within a packed PyTorch tensor).
+# and each leaf name -> (PyTorch leaf name, transposed?, part index within a packed PyTorch tensor).
 _LEAVES = {
     "kernel": ("weight", True, 0),
     "bias": ("bias", False, 0),
@@ -97,17 +97,34 @@ def _one_head_tree(params: Mapping[str, Any], head: str) -> dict:
     }
 
 
-def _reference_layout(config) -> dict[str, _Tensor]:
-    """PyTorch key -> where its values live in our tree, for ``config`` (one head)."""
+def reference_name_table(config) -> dict[tuple[str, ...], tuple[str, bool, int]]:
+    """The one-to-one table between our parameters and the reference's state_dict, for ``config`` (one head).
+
+    Returns:
+        Our parameter path (with ``heads`` in place of ``heads/<strategy>``) -> (PyTorch key, whether the tensor
+        is transposed, part index within a packed PyTorch tensor). No two paths share a (key, part).
+
+    Raises:
+        ValueError: ``config.model.ego_status`` is on (the reference has no ego-status embedding).
+    """
     if network.ego_status_channels(config.model.get("ego_status", "")):
         raise ValueError(f"config.model.ego_status is {config.model.ego_status!r}, but the reference model has no "
                          "ego-status embedding; its weights convert only with ego_status ''")
     tree = _one_head_tree(network.abstract_params(config), network.strategy_names(config)[0])
+    return {path: _torch_key(path) for path in traverse_util.flatten_dict(tree)}
+
+
+def _reference_layout(config, shapes: Mapping[tuple[str, ...], tuple[int, ...]]) -> dict[str, _Tensor]:
+    """PyTorch key -> where its values live in our tree, from :func:`reference_name_table` and our shapes."""
     layout: dict[str, _Tensor] = {}
-    for path, leaf in traverse_util.flatten_dict(tree).items():
-        key, transposed, part = _torch_key(path)
-        layout.setdefault(key, _Tensor(transposed, {})).parts[part] = (path, tuple(leaf.shape))
+    for path, (key, transposed, part) in reference_name_table(config).items():
+        layout.setdefault(key, _Tensor(transposed, {})).parts[part] = (path, tuple(shapes[path]))
     return layout
+
+
+def _abstract_shapes(config) -> dict[tuple[str, ...], tuple[int, ...]]:
+    tree = _one_head_tree(network.abstract_params(config), network.strategy_names(config)[0])
+    return {path: tuple(leaf.shape) for path, leaf in traverse_util.flatten_dict(tree).items()}
 
 
 def _as_numpy(value: Any) -> np.ndarray:
@@ -151,7 +168,7 @@ def params_from_state_dict(state_dict: Mapping[str, Any], config) -> dict:
             implies (the message names the key, the expected and the found shape, in PyTorch layout).
     """
     state = _strip_ddp_prefix(_unwrap_checkpoint(state_dict))
-    layout = _reference_layout(config)
+    layout = _reference_layout(config, _abstract_shapes(config))
     missing, unexpected = set(layout) - set(state), set(state) - set(layout)
     if missing or unexpected:
         parts = []
@@ -187,10 +204,7 @@ def state_dict_from_params(params: Mapping[str, Any], config, head: Optional[str
     """
     head = network.strategy_names(config)[0] if head is None else head
     flat = traverse_util.flatten_dict(_one_head_tree(params, head))
-    layout: dict[str, _Tensor] = {}
-    for path, value in flat.items():
-        key, transposed, part = _torch_key(path)
-        layout.setdefault(key, _Tensor(transposed, {})).parts[part] = (path, tuple(np.shape(value)))
+    layout = _reference_layout(config, {path: np.shape(value) for path, value in flat.items()})
     state = {}
     for key, tensor in layout.items():
         pieces = [np.asarray(flat[path]) for path, _ in tensor.torch_parts]

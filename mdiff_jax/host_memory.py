@@ -21,15 +21,24 @@ before JAX starts its threads. Programs that plan do not: batch-1 planning is sl
 ``experiments.benchmark --what=plan`` alternated: ``plan_ms`` 53 / 47 ms without, 69 / 57 with; either half of the
 setting alone, the arena limit or no mmap and no trim, was as slow). Set ``MDIFF_RETAIN_FREED_MEMORY=0`` to leave
 malloc as it is. Other C libraries (musl, macOS, Windows) have no ``mallopt``; there the call does nothing and says so.
+
+The buffers in question are XLA:CPU's: where JAX computes on an accelerator, the call leaves malloc alone too. The
+backend is decided without starting one where possible (``JAX_PLATFORMS``, or no accelerator plugin installed), since
+the options should be in force before JAX's threads exist.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import importlib.metadata
+import importlib.util
 import logging
 import os
 import platform
+import pkgutil
+
+import jax
 
 # mallopt parameter numbers from glibc's <malloc.h>.
 M_TRIM_THRESHOLD = -1
@@ -59,6 +68,34 @@ def retained() -> bool:
     return _applied is True
 
 
+def _configured_platforms() -> str:
+    """``JAX_PLATFORMS`` (or ``jax.config.jax_platforms``): the backends JAX may use, in order; '' for any."""
+    return str(jax.config.jax_platforms or "").strip()
+
+
+def _accelerator_plugins() -> list[str]:
+    """The PJRT plugins installed beside jaxlib (CUDA, ROCm, TPU, ...), which JAX would try before the CPU."""
+    names = [entry.name for entry in importlib.metadata.entry_points(group="jax_plugins")]
+    try:
+        import jax_plugins  # pylint: disable=g-import-not-at-top  (the namespace package of older plugins)
+        names += [module.name for module in pkgutil.iter_modules(jax_plugins.__path__)]
+    except ImportError:
+        pass
+    if importlib.util.find_spec("libtpu") is not None:
+        names.append("libtpu")
+    return names
+
+
+def _default_backend_is_cpu() -> bool:
+    """Whether JAX computes on the CPU; starts a backend only where an accelerator plugin leaves it open."""
+    platforms = _configured_platforms()
+    if platforms:
+        return platforms.split(",")[0].strip() == "cpu"
+    if not _accelerator_plugins():
+        return True
+    return jax.default_backend() == "cpu"
+
+
 def _apply() -> bool:
     if os.environ.get(OPT_OUT_ENV, "1").strip() == "0":
         logging.info("%s=0: malloc keeps its defaults", OPT_OUT_ENV)
@@ -67,10 +104,14 @@ def _apply() -> bool:
     if platform.system() != "Linux" or libc_name != "glibc":
         logging.info("host_memory: the C library is %r, not glibc; malloc keeps its defaults", libc_name or "unknown")
         return False
+    if not _default_backend_is_cpu():
+        logging.info("host_memory: JAX computes on an accelerator, not XLA:CPU; malloc keeps its defaults")
+        return False
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     libc.mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     for option, value in _GLIBC_OPTIONS:
         if libc.mallopt(option, value) != 1:
-            logging.warning("host_memory: glibc refused mallopt(%d, %d); freed memory may go back to the kernel", option, value)
+            logging.warning("host_memory: glibc refused mallopt(%d, %d); freed memory may go back to the kernel",
+                            option, value)
             return False
     return True

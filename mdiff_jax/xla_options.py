@@ -2,19 +2,18 @@
 
 XLA:CPU hands matmuls, and by default some other fusions, to YNNPACK. What is fastest depends on the shapes, so the
 options are set per compiled function (``jax.jit(..., compiler_options=...)``), never process-wide through
-``XLA_FLAGS``. On other backends, and with a jaxlib whose XLA does not know an option, both functions return None
-(XLA's defaults). Paper config, this project's 2-core CPU, one process, the variants timed in turn (BUILD_NOTES,
-"Measured results", session 12):
+``XLA_FLAGS``. They are XLA:CPU options: on any other backend, and with a jaxlib whose XLA does not know an option,
+both functions return None (XLA's defaults). The backend is looked up once per process (:func:`_on_cpu_backend`).
+Paper config on a 2-core CPU, the variants timed in turn in one process (BUILD_NOTES, CPU speed):
 
 * **Planning** (batch 1): the denoiser's matmuls have 11 to 44 rows, where XLA's own Eigen dots are faster than
   YNNPACK: ``plan`` 38.4 against 42.5 ms, ``plan_all_strategies`` 60.6 against 82.0 ms. At 16 scenes per call the
   two are within noise.
 * **Training**: per config (``config.train.ynn_fusion``), because the best set depends on the model's size. With
-  the host memory retained (``mdiff_jax.host_memory``; session 13), the paper-size step at batch 32 is fastest with
-  XLA's default set (YNNPACK for dots, reductions and some elementwise fusions): 5,837 ms against 6,776 for the
-  dots only and 5,770 for dots and reductions. ``tiny`` at its batch of 16 is fastest with the dots only: 294 ms
-  against 334 with the default. (Session 12 measured before the memory was retained, when every step also paid
-  ~1 million page faults, and found the dots only best for both: 8,044 against 10,028 ms.)
+  the host memory retained (``mdiff_jax.host_memory``), the paper-size step at batch 32 is fastest with XLA's default
+  set (YNNPACK for dots, reductions and some elementwise fusions): 5,837 ms against 6,776 for the dots only and
+  5,770 for dots and reductions. ``tiny`` at its batch of 16 is fastest with the dots only: 294 ms against 334 with
+  the default.
 """
 
 from __future__ import annotations
@@ -31,6 +30,12 @@ XLA_DEFAULT = "xla_default"  # the value of ``config.train.ynn_fusion`` that set
 
 
 @functools.cache
+def _on_cpu_backend() -> bool:
+    """Whether JAX computes on XLA:CPU here; the options below mean nothing to another backend's compiler."""
+    return jax.default_backend() == "cpu"
+
+
+@functools.cache
 def _xla_accepts(option: str, value: str) -> bool:
     """Whether this jaxlib's XLA knows the option and the value (older ones have no YNNPACK and reject both)."""
     try:
@@ -43,7 +48,7 @@ def _xla_accepts(option: str, value: str) -> bool:
 
 
 def _on_cpu(options: dict) -> Optional[dict]:
-    if jax.default_backend() != "cpu" or not all(_xla_accepts(k, v) for k, v in options.items()):
+    if not _on_cpu_backend() or not all(_xla_accepts(k, v) for k, v in options.items()):
         return None
     return dict(options)
 

@@ -77,6 +77,21 @@ def test_paper_config_layout_has_276_reference_keys():
     assert state["decoder.decoder.dit.t_embedder.mlp.2.weight"].shape == (192, 192)
 
 
+def test_the_name_table_is_one_to_one_and_the_cpu_kernels_change_nothing_in_it():
+    config = get_base_config()
+    table = convert.reference_name_table(config)
+    targets = [(key, part) for key, _, part in table.values()]
+    assert len(set(targets)) == len(targets) == len(table)
+    assert len({key for key, _, _ in table.values()}) == 276
+    assert table[("decoder", "heads", "proj_4", "kernel")] == ("decoder.decoder.dit.final_layer.proj.4.weight", True, 0)
+    assert table[("encoder", "fusion", "blocks_0", "attn", "kv_kernel")] == (
+        "encoder.encoder.fusion.blocks.0.attn.in_proj_weight", True, 1)
+    assert table[("decoder", "trunk", "t_embedder", "mlp_2", "bias")] == ("decoder.decoder.dit.t_embedder.mlp.2.bias",
+                                                                         False, 0)
+    config.model.cpu_kernels = True
+    assert convert.reference_name_table(config) == table
+
+
 @pytest.mark.parametrize("nesting", ["ema_state_dict", "model"])
 def test_checkpoint_nesting_and_ddp_prefix(state_dict, nesting):
     checkpoint = {nesting: {"module." + k: v for k, v in state_dict.items()}, "epoch": 500}

@@ -79,3 +79,27 @@ def test_asking_whether_it_is_retained_applies_nothing(monkeypatch):
     assert host_memory._applied is None  # a report (the train benchmark's) must not set malloc options itself
     monkeypatch.setattr(host_memory, "_applied", True)
     assert host_memory.retained() is True
+
+
+def test_an_accelerator_backend_leaves_malloc_alone(monkeypatch, caplog):
+    monkeypatch.setattr(host_memory, "_applied", None)
+    monkeypatch.delenv(host_memory.OPT_OUT_ENV, raising=False)
+    monkeypatch.setattr(platform, "libc_ver", lambda: ("glibc", "2.36"))
+    monkeypatch.setattr(host_memory, "_configured_platforms", lambda: "cuda,cpu")
+    with caplog.at_level("INFO"):
+        assert host_memory.retain_freed_memory() is False
+    assert "accelerator" in caplog.text
+
+
+def test_the_backend_is_read_from_jax_platforms_without_starting_one(monkeypatch):
+    def no_backend():
+        raise AssertionError("jax.default_backend() started a backend")
+
+    monkeypatch.setattr(host_memory.jax, "default_backend", no_backend)
+    monkeypatch.setattr(host_memory, "_configured_platforms", lambda: "cpu")
+    assert host_memory._default_backend_is_cpu()
+    monkeypatch.setattr(host_memory, "_configured_platforms", lambda: "tpu")
+    assert not host_memory._default_backend_is_cpu()
+    monkeypatch.setattr(host_memory, "_configured_platforms", lambda: "")
+    monkeypatch.setattr(host_memory, "_accelerator_plugins", lambda: [])
+    assert host_memory._default_backend_is_cpu()  # no plugin: JAX can only run on the CPU

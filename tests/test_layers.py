@@ -1,154 +1,85 @@
-"""The layers with their own backward pass: the leading-axis Linear (``mdiff_jax.model.layers.leading_axis_dense``),
-the last-axis Linear over many rows (``many_rows_dense``), the LayerNorm (``layer_norm_affine``) and the hashed
-dropout (``hashed_dropout``)."""
+"""The plain layers against the PyTorch formulas they reproduce, written out here in numpy (float64)."""
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
+from scipy.special import erf
 
-from mdiff_jax.model.layers import (
-    ROW_CHUNK,
-    WEIGHT_GRADIENT_CHUNK,
-    _chunk_count,
-    _leading_axis_affine,
-    LAYER_NORM_EPS,
-    LayerNorm,
-    Linear,
-    bernoulli_mask,
-    contract_in_chunks,
-    hashed_dropout,
-    layer_norm_affine,
-    leading_axis_dense,
-    many_rows_dense,
-)
+from mdiff_jax.model.layers import LAYER_NORM_EPS, Mlp, MultiHeadAttention, TorchLayerNorm, gelu
 
 
-def _assert_gradients_match_autodiff(ours_fn, reference_fn, args, names, objective, rtol):
-    """Jitted gradients of objective(ours_fn(*args)) against autodiff's of objective(reference_fn(*args)), for every
-    argument: same shapes and dtypes, equal up to float32 summation order. Returns ours."""
-    def grads(f):
-        return jax.jit(jax.grad(lambda *a: objective(f(*a)), tuple(range(len(args)))))(*args)
-
-    ours, autodiff = grads(ours_fn), grads(reference_fn)
-    for name, a, b in zip(names, ours, autodiff):
-        assert a.shape == b.shape and a.dtype == b.dtype, name
-        np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-5 * float(jnp.abs(b).max()), err_msg=name)
-    return ours
+def _layer_norm_reference(x, scale, bias, eps):
+    centred = x - x.mean(-1, keepdims=True)
+    return centred / np.sqrt((centred**2).mean(-1, keepdims=True) + eps) * scale + bias
 
 
-def test_leading_axis_dense_backward_is_autodiffs_in_chunks():
-    """The token mixers' Linear: same value as the plain contraction, and gradients equal to autodiff's up to float32
-    summation order, with the kernel gradient summed over chunks of the trailing axes."""
-    x = jax.random.normal(jax.random.key(0), (16, 4, 32, 128))  # trailing length 16,384: two chunks of 8,192
-    assert _chunk_count(x[0].size, WEIGHT_GRADIENT_CHUNK) == 2
-    kernel = jax.random.normal(jax.random.key(1), (16, 12)) / 4
-    bias = jax.random.normal(jax.random.key(2), (12,))
-    weights = jax.random.normal(jax.random.key(3), (12,) + x.shape[1:])
-    np.testing.assert_array_equal(leading_axis_dense(x, kernel, bias), _leading_axis_affine(x, kernel, bias))
-
-    _assert_gradients_match_autodiff(leading_axis_dense, _leading_axis_affine, (x, kernel, bias),
-                                     ("x", "kernel", "bias"), lambda y: jnp.sum(jnp.tanh(y) * weights), rtol=1e-5)
+def test_layer_norm_is_torchs_with_eps_1e5():
+    """eps 1e-5, not Flax's 1e-6: on rows of variance ~1e-5 the two give visibly different outputs."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([3.0 * rng.normal(size=(4, 48)) + 1.5, 3e-3 * rng.normal(size=(4, 48))]).astype(np.float32)
+    scale, bias = (1.0 + rng.normal(size=48) / 4).astype(np.float32), rng.normal(size=48).astype(np.float32)
+    out = TorchLayerNorm().apply({"params": {"scale": scale, "bias": bias}}, x)
+    ours = _layer_norm_reference(x.astype(np.float64), scale, bias, LAYER_NORM_EPS)
+    np.testing.assert_allclose(out, ours, rtol=1e-5, atol=1e-5)
+    flax_default = _layer_norm_reference(x.astype(np.float64), scale, bias, 1e-6)
+    assert np.abs(ours[4:] - flax_default[4:]).max() > 0.1
 
 
-def test_chunked_contraction_and_its_chunk_choice():
-    assert _chunk_count(286_720, 8192) == 35  # the paper's lanes at batch 32: 64 tokens x (32 x 70 x 128)
-    assert _chunk_count(131_072, 8192) == 16
-    assert _chunk_count(16_000, 8192) == 1  # shorter than two chunks: one contraction
-    assert _chunk_count(2 * 65_537, 8192) == 1  # twice a prime: chunks of 2 or 65,537 columns are no use
-    x = jax.random.normal(jax.random.key(0), (5, 3 * 1024))
-    g = jax.random.normal(jax.random.key(1), (7, 3 * 1024))
-    product, sums = contract_in_chunks(x, g, axis=1, chunk=1024)
-    np.testing.assert_allclose(product, np.asarray(x) @ np.asarray(g).T, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(sums, np.asarray(g).sum(1), rtol=1e-5, atol=1e-4)
-    product, sums = contract_in_chunks(x.T, g.T, axis=0, chunk=1024)
-    np.testing.assert_allclose(product, np.asarray(x) @ np.asarray(g).T, rtol=1e-5, atol=1e-4)
-    np.testing.assert_allclose(sums, np.asarray(g).sum(1), rtol=1e-5, atol=1e-4)
+def test_exact_and_tanh_gelu():
+    x = np.linspace(-6.0, 6.0, 1001).astype(np.float32)
+    np.testing.assert_allclose(gelu(x, approximate=False), x * 0.5 * (1 + erf(x / np.sqrt(2.0))), atol=2e-6)
+    tanh_form = 0.5 * x * (1 + np.tanh(np.sqrt(2 / np.pi) * (x + 0.044715 * x**3)))
+    np.testing.assert_allclose(gelu(x, approximate=True), tanh_form, atol=2e-6)
+    assert np.abs(np.asarray(gelu(x, approximate=True)) - np.asarray(gelu(x, approximate=False))).max() > 1e-4
 
 
-def _plain_dense(x, kernel, bias):
-    return x @ kernel + bias
+def test_mlp_is_fc1_gelu_fc2_with_dropout_only_in_training():
+    x = jax.random.normal(jax.random.key(0), (64, 12))
+    mlp = Mlp(hidden_features=20, out_features=6, dropout_rate=0.5)
+    variables = mlp.init(jax.random.key(1), x)
+    p = variables["params"]
+    assert {k: v["kernel"].shape for k, v in p.items()} == {"fc1": (12, 20), "fc2": (20, 6)}
+    expected = gelu(x @ p["fc1"]["kernel"] + p["fc1"]["bias"], approximate=False) @ p["fc2"]["kernel"] + \
+        p["fc2"]["bias"]
+    np.testing.assert_allclose(mlp.apply(variables, x), expected, rtol=1e-6, atol=1e-6)
+    trained = mlp.apply(variables, x, train=True, rngs={"dropout": jax.random.key(2)})
+    assert np.abs(np.asarray(trained - expected)).max() > 1e-2
+    with pytest.raises(Exception, match="dropout"):
+        mlp.apply(variables, x, train=True)  # training without a dropout rng is an error, not a silent identity
 
 
-def test_many_rows_dense_backward_is_autodiffs_in_row_chunks():
-    """The channel mixers' Linear: the plain value, and gradients equal to autodiff's up to float32 summation order,
-    with the kernel gradient summed over chunks of rows."""
-    x = jax.random.normal(jax.random.key(0), (8, 4, 256, 24))  # 8,192 rows: two chunks of 4,096
-    assert _chunk_count(x.size // x.shape[-1], ROW_CHUNK) == 2
-    kernel = jax.random.normal(jax.random.key(1), (24, 20)) / 4
-    bias = jax.random.normal(jax.random.key(2), (20,))
-    weights = jax.random.normal(jax.random.key(3), x.shape[:-1] + (20,))
-    np.testing.assert_array_equal(many_rows_dense(x, kernel, bias), _plain_dense(x, kernel, bias))
-    _assert_gradients_match_autodiff(many_rows_dense, _plain_dense, (x, kernel, bias), ("x", "kernel", "bias"),
-                                     lambda y: jnp.sum(jnp.tanh(y) * weights), rtol=1e-5)
+def _attention_reference(query, context, params, num_heads, key_padding_mask):
+    """torch.nn.MultiheadAttention with the packed projections split as in our parameters, in float64."""
+    p = {k: np.asarray(v, np.float64) for k, v in params.items() if k != "out_proj"}
+    d = query.shape[-1]
+    hd = d // num_heads
+    q = query @ p["q_kernel"] + p["q_bias"]
+    kv = context @ p["kv_kernel"] + p["kv_bias"]
+    k, v = kv[..., :d], kv[..., d:]
+    split = lambda a: a.reshape(a.shape[0], a.shape[1], num_heads, hd).transpose(0, 2, 1, 3)  # noqa: E731
+    scores = split(q) @ split(k).transpose(0, 1, 3, 2) / np.sqrt(hd)
+    scores = np.where(key_padding_mask[:, None, None, :], -np.inf, scores)
+    weights = np.exp(scores - scores.max(-1, keepdims=True))
+    weights /= weights.sum(-1, keepdims=True)
+    out = (weights @ split(v)).transpose(0, 2, 1, 3).reshape(query.shape)
+    return out @ np.asarray(params["out_proj"]["kernel"]) + np.asarray(params["out_proj"]["bias"])
 
 
-def test_linear_takes_the_chunked_backward_only_for_many_rows():
-    """A last-axis Linear over rows that fill two chunks differentiates through ``many_rows_dense``'s loop; a small
-    one (the DiT's, the heads') keeps autodiff's single contraction. The values are the same expression either way."""
-    def kernel_gradient_has_loop(rows):
-        x = jnp.ones((rows, 16))
-        params = Linear(8).init(jax.random.key(0), x)
-        objective = lambda p: jnp.sum(Linear(8).apply(p, x) ** 2)
-        return "scan" in str(jax.make_jaxpr(jax.grad(objective))(params))  # fori_loop with static bounds
-
-    assert kernel_gradient_has_loop(2 * ROW_CHUNK)
-    assert not kernel_gradient_has_loop(2 * ROW_CHUNK - 1)
-
-
-def _autodiff_layer_norm(x, scale, bias):
-    """The LayerNorm formula as PyTorch writes it, left to autodiff."""
-    centred = x - jnp.mean(x, axis=-1, keepdims=True)
-    variance = jnp.mean(centred * centred, axis=-1, keepdims=True)
-    return centred * jax.lax.rsqrt(variance + LAYER_NORM_EPS) * scale + bias
-
-
-def test_layer_norm_backward_is_the_closed_form_of_autodiffs():
-    """Same value as the module always computed (parity does not move) and gradients equal to autodiff's of the plain
-    formula up to float32 summation order, for x, scale and bias; the module's parameters get them too."""
-    x = 3.0 * jax.random.normal(jax.random.key(0), (4, 6, 48)) + 1.5
-    scale = 1.0 + jax.random.normal(jax.random.key(1), (48,)) / 4
-    bias = jax.random.normal(jax.random.key(2), (48,))
-    weights = jax.random.normal(jax.random.key(3), x.shape)
-    np.testing.assert_allclose(layer_norm_affine(x, scale, bias), _autodiff_layer_norm(x, scale, bias),
-                               rtol=1e-5, atol=1e-5)
-    module_out = LayerNorm().apply({"params": {"scale": scale, "bias": bias}}, x)
-    np.testing.assert_array_equal(module_out, layer_norm_affine(x, scale, bias))
-
-    def objective(y):
-        return jnp.sum(jnp.sin(y) * weights)
-
-    ours = _assert_gradients_match_autodiff(layer_norm_affine, _autodiff_layer_norm, (x, scale, bias),
-                                            ("x", "scale", "bias"), objective, rtol=1e-4)
-    # The gradient w.r.t. x of a normalisation is orthogonal to the constant and to x_hat directions per row.
-    x_hat = layer_norm_affine(x, jnp.ones(48), jnp.zeros(48))
-    np.testing.assert_allclose(jnp.sum(ours[0], -1), 0.0, atol=1e-4)
-    np.testing.assert_allclose(jnp.sum(ours[0] * x_hat, -1), 0.0, atol=1e-3)
-    module_grads = jax.grad(lambda p: objective(LayerNorm().apply({"params": p}, x)))(
-        {"scale": scale, "bias": bias})
-    np.testing.assert_allclose(module_grads["scale"], ours[1], rtol=1e-5, atol=1e-5)  # eager against jitted
-    np.testing.assert_allclose(module_grads["bias"], ours[2], rtol=1e-5, atol=1e-5)
-
-
-def test_hashed_dropout_recomputes_its_mask_for_autodiffs_gradient():
-    """The dropout that hashes its mask again in the backward pass: the value of ``where(mask, x / p, 0)`` with
-    ``bernoulli_mask``'s mask, and a gradient equal to autodiff's through the same mask, bit for bit; the mask is not
-    among the forward pass's residuals."""
-    key = jax.random.key(7)
-    x = jax.random.normal(jax.random.key(0), (32, 5, 24))
-    weights = jax.random.normal(jax.random.key(1), x.shape)
-    seed = jax.random.bits(key, (2,), jnp.uint32)
-    keep = bernoulli_mask(key, 0.9, x.shape)
-
-    def plain(x):
-        return jnp.where(keep, x / jnp.float32(0.9), jnp.float32(0.0))
-
-    np.testing.assert_array_equal(hashed_dropout(x, seed, 0.9), plain(x))
-    ours, vjp = jax.vjp(lambda x: hashed_dropout(jnp.sin(x), seed, 0.9), x)
-    expected, plain_vjp = jax.vjp(lambda x: plain(jnp.sin(x)), x)
-    np.testing.assert_array_equal(ours, expected)
-    np.testing.assert_array_equal(vjp(weights)[0], plain_vjp(weights)[0])
-    residual_shapes = [r.shape for r in jax.tree.leaves(vjp)]
-    assert keep.shape in residual_shapes  # sin's cos(x), not a mask
-    assert not any(r.dtype == jnp.bool_ for r in jax.tree.leaves(vjp))
+def test_attention_is_torchs_multihead_attention_with_a_key_padding_mask():
+    rng = np.random.default_rng(0)
+    query, context = rng.normal(size=(2, 5, 16)), rng.normal(size=(2, 7, 16))
+    mask = np.zeros((2, 7), bool)
+    mask[1, 3:] = True  # scene 1: keys 3..6 are padding
+    attn = MultiHeadAttention(embed_dim=16, num_heads=4)
+    variables = attn.init(jax.random.key(0), jnp.asarray(query, jnp.float32), jnp.asarray(context, jnp.float32))
+    out = attn.apply(variables, jnp.asarray(query, jnp.float32), jnp.asarray(context, jnp.float32), mask)
+    expected = _attention_reference(query, context, variables["params"], 4, mask)
+    np.testing.assert_allclose(out, expected, rtol=1e-4, atol=1e-5)
+    moved = context.copy()
+    moved[1, 3:] += 5.0  # padded keys carry no weight
+    out_moved = attn.apply(variables, jnp.asarray(query, jnp.float32), jnp.asarray(moved, jnp.float32), mask)
+    np.testing.assert_allclose(out_moved[1], out[1], atol=1e-6)
+    assert np.abs(np.asarray(out_moved[0] - out[0])).max() == 0.0  # scene 0's context did not change

@@ -1,4 +1,5 @@
-"""The encoder / DiT port: parity with the reference PyTorch model, masking semantics, heads, init, dropout.
+"""The encoder / DiT port with plain layers: parity with the reference PyTorch model, masking semantics, heads,
+init, dropout. The CPU kernels (``config.model.cpu_kernels``) have their own tests in ``tests/test_cpu_kernels.py``.
 
 All tests share one small config (the parity fixture's: hidden 64, depths 2, 4 attention heads, 4 strategy heads)
 and a handful of jitted functions, so the file compiles each computation once.
@@ -18,10 +19,9 @@ from conftest import requires_shared
 from mdiff_jax import planner
 from mdiff_jax.config import get_base_config
 from mdiff_jax.convert import load_reference_params
-from mdiff_jax.flops import sub_jaxprs
 from mdiff_jax.model import network
 from mdiff_jax.model.encoder import FusionEncoder
-from mdiff_jax.model.layers import Dropout, DropPath, bernoulli_mask, hashed_bits
+from mdiff_jax.model.layers import DropPath
 
 PARITY_TOL = 1e-4
 
@@ -52,7 +52,6 @@ def _denoise(p, c, x, t, sid):
 denoise_jit = jax.jit(_denoise)
 all_heads_jit = jax.jit(lambda p, c, x, t: network.denoise_all_heads(p, CFG, c, x, t))
 apply_head_jit = jax.jit(network.apply_head)
-
 
 
 
@@ -313,47 +312,6 @@ def test_empty_neighbours_are_masked_in_self_attention(params, encoded):
     assert np.abs(out[1, empty] - base[1, empty]).max() > 1e-3  # their own (ignored) predictions do change
 
 
-def test_row_alignment_padding_changes_no_real_agent(params, encoded, monkeypatch):
-    """Batch x agents not a multiple of 4 gets masked zero agents appended; the outputs of the real ones must equal
-    an unpadded call's, for all three denoiser entry points, with a scene whose neighbours are partly empty."""
-    cond = condition_jit(params, encoded)
-    x_t, t = noisy_trajectories(), jnp.array([0.5, 0.3])
-    head = params["decoder"]["heads"]["aggressive"]
-
-    def calls():  # new functions each time: JAX caches traces by function, and the row multiple is read at tracing
-        return {
-            "denoise": lambda c, x, t: network.denoise(params, CFG, c, x, t, jnp.int32(1)),
-            "all_heads": lambda c, x, t: network.denoise_all_heads(params, CFG, c, x, t),
-            "with_head": lambda c, x, t: network.denoise_with_head(params, CFG, c, x, t, head),
-        }
-
-    batch_one = jax.tree.map(lambda a: a[1:], cond)
-    assert (1 * P) % network.MATMUL_ROW_MULTIPLE and (2 * P) % network.MATMUL_ROW_MULTIPLE  # both get padded
-
-    def padded_agents(fn, *args):
-        """The agent counts of every 4-d [B, P', F, 4] ``pad`` output in fn's jaxpr, nested calls included."""
-        def walk(jaxpr):
-            for eqn in jaxpr.eqns:
-                if eqn.primitive.name == "pad" and eqn.outvars[0].aval.ndim == 4:
-                    yield eqn.outvars[0].aval.shape[1]
-                for inner in sub_jaxprs(eqn.params):
-                    yield from walk(inner)
-        return set(walk(jax.make_jaxpr(fn)(*args).jaxpr))
-
-    cases = [("denoise", cond, x_t, t)] + [(name, batch_one, x_t[1:], t[1:]) for name in calls()]
-    for name, c, x, tt in cases:
-        fn = calls()[name]
-        aligned = np.asarray(jax.jit(fn)(c, x, tt))
-        assert padded_agents(fn, c, x, tt) == {P + (-P % (4 // np.gcd(x.shape[0], 4)))}, name
-        with monkeypatch.context() as m:
-            m.setattr(network, "MATMUL_ROW_MULTIPLE", 1)
-            fn = calls()[name]
-            assert not padded_agents(fn, c, x, tt), name
-            plain = np.asarray(jax.jit(fn)(c, x, tt))
-        assert aligned.shape == plain.shape and aligned.shape[-3:] == (P, F, 4), name
-        np.testing.assert_allclose(aligned, plain, atol=1e-5, err_msg=name)
-
-
 def test_route_encoder_padding(params, scenes, encoded):
     cond = condition_jit(params, encoded)
     assert np.abs(np.asarray(cond.route_encoding)).min(axis=-1).max() > 0
@@ -457,37 +415,6 @@ def test_drop_path_drops_whole_samples():
     assert (per_sample.min(axis=1) == per_sample.max(axis=1)).all()  # one decision per sample
     assert abs((per_sample[:, 0] == 0).mean() - 0.25) < 0.03
     np.testing.assert_array_equal(np.asarray(DropPath(0.25).apply({}, x, train=False)), np.asarray(x))
-
-
-def test_hashed_dropout_mask_statistics():
-    """The counter-hash mask keeps elements with the requested probability, independently of their neighbours and
-    of the leading / trailing axes, differs between keys, and repeats for the same key."""
-    shape = (64, 50, 40)
-    key = jax.random.key(3)
-    mask = np.asarray(bernoulli_mask(key, 0.9, shape))
-    n = mask.size
-    assert abs(mask.mean() - 0.9) < 4 * np.sqrt(0.09 / n)
-    for axis in range(3):  # no drift along any axis
-        per_slice = mask.mean(axis=tuple(a for a in range(3) if a != axis))
-        assert np.abs(per_slice - 0.9).max() < 6 * np.sqrt(0.09 * shape[axis] / n)
-    flat = mask.ravel().astype(np.float64) - mask.mean()
-    for lag in (1, 40, 2000):  # neighbours along the last, middle and first axes
-        assert abs((flat[:-lag] * flat[lag:]).mean() / flat.var()) < 0.02
-    np.testing.assert_array_equal(mask, np.asarray(bernoulli_mask(key, 0.9, shape)))
-    other = np.asarray(bernoulli_mask(jax.random.key(4), 0.9, shape))
-    assert abs((mask == other).mean() - (0.9**2 + 0.1**2)) < 0.01  # independent masks agree at chance level
-    bits = np.asarray(hashed_bits(key, (200_000,)))
-    for bit in (0, 13, 31):
-        assert abs(((bits >> bit) & 1).mean() - 0.5) < 0.01
-
-
-def test_dropout_module_semantics():
-    x = jnp.full((300, 200), 2.0)
-    out = np.asarray(Dropout(0.2).apply({}, x, train=True, rngs={"dropout": jax.random.key(0)}))
-    assert set(np.unique(out)) <= {np.float32(0.0), np.float32(2.0) / np.float32(0.8)}
-    assert abs(out.mean() - 2.0) < 0.03  # inverted dropout keeps the expectation
-    np.testing.assert_array_equal(np.asarray(Dropout(0.2).apply({}, x, train=False)), np.asarray(x))
-    np.testing.assert_array_equal(np.asarray(Dropout(1.0).apply({}, x, train=True, rngs={"dropout": jax.random.key(0)})), 0.0)
 
 
 def test_dropout_only_in_training(params, scenes):

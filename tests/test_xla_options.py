@@ -26,3 +26,9 @@ def test_an_option_xla_does_not_know_falls_back_to_the_defaults_with_a_warning(c
     if jax.default_backend() == "cpu":
         assert "xla_cpu_experimental_ynn_fusion_type='NOT_A_FUSION_TYPE'" in caplog.text
         assert "using its defaults" in caplog.text
+
+
+def test_another_backend_gets_no_cpu_options(monkeypatch):
+    monkeypatch.setattr(xla_options, "_on_cpu_backend", lambda: False)
+    assert xla_options.planning_compiler_options() is None
+    assert xla_options.training_compiler_options("LIBRARY_FUSION_TYPE_DOT") is None

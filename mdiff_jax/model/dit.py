@@ -11,6 +11,8 @@ sampler with a known time grid can compute for all its steps at once) and the to
 The reference recomputes everything inside every network evaluation; precomputing is exact in eval mode.
 
 Tokens are whole agent trajectories: each of the P = 1 + M agents is one token of (1 + future_len) x 4 values.
+Every module has a ``cpu_kernels`` attribute (``config.model.cpu_kernels``): its layers then come from
+:mod:`mdiff_jax.model.cpu_kernels`, with the same parameters.
 """
 
 from __future__ import annotations
@@ -21,8 +23,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mdiff_jax.model.layers import Mlp, MultiHeadAttention, embedding_normal, gelu, layer_norm, linear
-from mdiff_jax.model.mixer import MixerBlock, mix_and_pool
+from mdiff_jax.model.cpu_kernels import layer_set
+from mdiff_jax.model.layers import Mlp, MultiHeadAttention, embedding_normal, gelu
+from mdiff_jax.model.mixer import mix_and_pool
 
 # Sizes fixed in the reference (they do not follow hidden_dim).
 ROUTE_MIXER_TOKENS = 32
@@ -31,10 +34,9 @@ PREPROJ_HIDDEN = 512
 TIME_FREQUENCY_DIM = 256
 TIME_MAX_PERIOD = 10000.0
 FINAL_LAYER_EXPANSION = 4  # final_layer.proj hidden = 4 * hidden_dim, independent of mlp_ratio
-# ego_current_state channels the optional ego-status embedding reads: the velocity vx, vy. Not the acceleration,
-# steering or yaw rate: in closed loop those come back from the tracker that follows the last plan. Reading them gave
-# the tiny base head a closed-loop score of 4.1, against 21.1 with the velocity only (BUILD_NOTES, Model).
-# ``config.model.ego_status``: which channels of ``ego_current_state`` the ego-status embedding reads.
+# ``config.model.ego_status``: which channels of ``ego_current_state`` the ego-status embedding reads. 'velocity'
+# leaves out the acceleration, steering and yaw rate: in closed loop those come back from the tracker that follows
+# the last plan, and reading them gave the tiny base head a closed-loop score of 4.1 against 21.1 (BUILD_NOTES, Model).
 EGO_STATUS_CHANNELS = {"velocity": slice(4, 6), "kinematics": slice(4, 10)}  # vx, vy (+ ax, ay, steering, yaw rate)
 
 
@@ -59,11 +61,13 @@ class TimestepEmbedder(nn.Module):
     """``dit.py:TimestepEmbedder``: sinusoidal features of t -> Linear (``mlp.0``) -> SiLU -> Linear (``mlp.2``)."""
 
     hidden_dim: int
+    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, t: jax.Array) -> jax.Array:
-        h = linear(self.hidden_dim, name="mlp_0")(timestep_frequencies(t))
-        return linear(self.hidden_dim, name="mlp_2")(nn.silu(h))
+        dense = layer_set(self.cpu_kernels).Dense
+        h = dense(self.hidden_dim, name="mlp_0")(timestep_frequencies(t))
+        return dense(self.hidden_dim, name="mlp_2")(nn.silu(h))
 
 
 class RouteEncoder(nn.Module):
@@ -81,20 +85,19 @@ class RouteEncoder(nn.Module):
     dropout_rate: float
     mixer_tokens: int = ROUTE_MIXER_TOKENS
     mixer_channels: int = ROUTE_MIXER_CHANNELS
+    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, route_lanes: jax.Array, train: bool = False) -> jax.Array:
+        layers = layer_set(self.cpu_kernels)
         points = route_lanes[..., :4].reshape(route_lanes.shape[0], -1, 4)
         has_route = jnp.any(points != 0, axis=(1, 2))
-        x = mix_and_pool(
-            points,
-            Mlp(self.mixer_channels, self.mixer_channels, name="channel_pre_project"),
-            Mlp(self.mixer_tokens, self.mixer_tokens, axis=0, name="token_pre_project"),
-            [MixerBlock(self.dropout_rate, name="Mixer")],
-            train,
-        )
-        x = layer_norm(name="norm")(x)
-        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, name="emb_project")(x, train)
+        x = mix_and_pool(points, mixer_tokens=self.mixer_tokens, mixer_channels=self.mixer_channels,
+                         block_names=["Mixer"], dropout_rate=self.dropout_rate, train=train,
+                         cpu_kernels=self.cpu_kernels)
+        x = layers.LayerNorm(name="norm")(x)
+        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, layer_set=layers,
+                name="emb_project")(x, train)
         return jnp.where(has_route[:, None], x, 0.0)
 
 
@@ -118,19 +121,21 @@ class DiTBlock(nn.Module):
     mlp_ratio: float
     dropout_rate: float
     paper_residuals: bool = False
+    cpu_kernels: bool = False
 
     def setup(self):
         d = self.hidden_dim
         mlp_hidden = int(d * self.mlp_ratio)
-        self.norm1 = layer_norm()
-        self.attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate)
-        self.norm2 = layer_norm()
-        self.mlp1 = Mlp(mlp_hidden, d, approximate_gelu=True)
-        self.adaLN_modulation_1 = linear(6 * d)
-        self.norm3 = layer_norm()
-        self.cross_attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate)
-        self.norm4 = layer_norm()
-        self.mlp2 = Mlp(mlp_hidden, d, approximate_gelu=True)
+        layers = layer_set(self.cpu_kernels)
+        self.norm1 = layers.LayerNorm()
+        self.attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate, layers)
+        self.norm2 = layers.LayerNorm()
+        self.mlp1 = Mlp(mlp_hidden, d, approximate_gelu=True, layer_set=layers)
+        self.adaLN_modulation_1 = layers.Dense(6 * d)
+        self.norm3 = layers.LayerNorm()
+        self.cross_attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate, layers)
+        self.norm4 = layers.LayerNorm()
+        self.mlp2 = Mlp(mlp_hidden, d, approximate_gelu=True, layer_set=layers)
 
     def cross_key_value(self, encoding: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Cross-attention (keys [B, H, hd, T], values [B, H, T, hd]) of the encoder tokens (time-independent)."""
@@ -186,6 +191,7 @@ class DiTTrunk(nn.Module):
             (:data:`EGO_STATUS_CHANNELS`): an Mlp(D, D) embedding of those normalised channels is added to the
             route encoding, so it reaches every block's and every head's adaLN condition. The reference's planner
             sees only the ego's pose and must infer its motion from the scene.
+        cpu_kernels: Build the layers from :mod:`mdiff_jax.model.cpu_kernels` (same parameters).
     """
 
     hidden_dim: int
@@ -199,18 +205,21 @@ class DiTTrunk(nn.Module):
     route_mixer_channels: int = ROUTE_MIXER_CHANNELS
     preproj_hidden: int = PREPROJ_HIDDEN
     ego_status: str = ""
+    cpu_kernels: bool = False
 
     def setup(self):
         d = self.hidden_dim
+        layers = layer_set(self.cpu_kernels)
         self.route_encoder = RouteEncoder(d, self.route_dropout_rate, self.route_mixer_tokens,
-                                          self.route_mixer_channels)
+                                          self.route_mixer_channels, self.cpu_kernels)
         self.agent_embedding = nn.Embed(2, d, embedding_init=embedding_normal)
-        self.preproj = Mlp(self.preproj_hidden, d)
-        self.t_embedder = TimestepEmbedder(d)
+        self.preproj = Mlp(self.preproj_hidden, d, layer_set=layers)
+        self.t_embedder = TimestepEmbedder(d, self.cpu_kernels)
         if self.ego_status:
-            self.ego_status_embedding = Mlp(d, d, approximate_gelu=True)
+            self.ego_status_embedding = Mlp(d, d, approximate_gelu=True, layer_set=layers)
         self.blocks = [
-            DiTBlock(d, self.num_heads, self.mlp_ratio, self.attention_dropout_rate, self.paper_residuals)
+            DiTBlock(d, self.num_heads, self.mlp_ratio, self.attention_dropout_rate, self.paper_residuals,
+                     self.cpu_kernels)
             for _ in range(self.depth)
         ]
 
@@ -304,16 +313,19 @@ class FinalLayer(nn.Module):
 
     Attributes:
         output_dim: (1 + future_len) * 4.
+        cpu_kernels: Build the layers from :mod:`mdiff_jax.model.cpu_kernels` (same parameters).
     """
 
     output_dim: int
+    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, y: jax.Array) -> jax.Array:
         d = x.shape[-1]
-        shift, scale = jnp.split(linear(2 * d, name="adaLN_modulation_1")(nn.silu(y)), 2, axis=-1)
-        x = modulate(layer_norm(name="norm_final")(x), shift, scale)
-        x = layer_norm(name="proj_0")(x)
-        x = gelu(linear(FINAL_LAYER_EXPANSION * d, name="proj_1")(x), approximate=True)
-        x = layer_norm(name="proj_3")(x)
-        return linear(self.output_dim, name="proj_4")(x)
+        layers = layer_set(self.cpu_kernels)
+        shift, scale = jnp.split(layers.Dense(2 * d, name="adaLN_modulation_1")(nn.silu(y)), 2, axis=-1)
+        x = modulate(layers.LayerNorm(name="norm_final")(x), shift, scale)
+        x = layers.LayerNorm(name="proj_0")(x)
+        x = gelu(layers.Dense(FINAL_LAYER_EXPANSION * d, name="proj_1")(x), approximate=True)
+        x = layers.LayerNorm(name="proj_3")(x)
+        return layers.Dense(self.output_dim, name="proj_4")(x)

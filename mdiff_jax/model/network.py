@@ -20,6 +20,10 @@ Typical inference (one plan; ``mdiff_jax.planner.plan`` wraps it with the solver
 All functions are jittable; ``config`` is static (close over it, or pass an ``ml_collections.FrozenConfigDict`` as a
 static argument). With ``train=True`` a ``rng`` must be given; it feeds the ``'dropout'`` collection. ``train=False``
 is deterministic and exact w.r.t. the reference in eval mode. The network is an x_start (x0-prediction) model only.
+
+With ``config.model.cpu_kernels`` the modules build their layers from :mod:`mdiff_jax.model.cpu_kernels` (same
+parameter tree, same values up to float32 rounding), dropout keys become ``unsafe_rbg`` keys, and eval-mode DiT calls
+run on agent rows padded to a multiple of 4; without it every layer is a plain Flax one.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import numpy as np
 from flax import struct, traverse_util
 
 from mdiff_jax.data.scene import MODEL_INPUT_KEYS
-from mdiff_jax.model import dit
+from mdiff_jax.model import cpu_kernels, dit
 from mdiff_jax.model.dit import DiTTrunk, FinalLayer
 from mdiff_jax.model.encoder import Encoder
 
@@ -102,10 +106,12 @@ class TrunkOutput:
     Attributes:
         features: [B, P, D] agent tokens after the last DiT block.
         condition: [B, D] adaLN condition y = route encoding + time embedding.
+        cpu_kernels: Whether the heads run with :mod:`mdiff_jax.model.cpu_kernels` (static; the trunk's setting).
     """
 
     features: jax.Array
     condition: jax.Array
+    cpu_kernels: bool = struct.field(pytree_node=False, default=False)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -134,6 +140,11 @@ def trajectory_dim(config) -> int:
     return (int(config.data.future_len) + 1) * 4
 
 
+def uses_cpu_kernels(config) -> bool:
+    """``config.model.cpu_kernels``; False where a config has no such field."""
+    return bool(config.model.get("cpu_kernels", False))
+
+
 def build_encoder(config) -> Encoder:
     """The Linen encoder module for ``config.model``."""
     m = config.model
@@ -145,6 +156,7 @@ def build_encoder(config) -> Encoder:
         dropout_rate=float(m.encoder_drop_path_rate),
         mixer_tokens=int(m.mixer_tokens),
         mixer_channels=int(m.mixer_channels),
+        cpu_kernels=uses_cpu_kernels(config),
     )
 
 
@@ -178,6 +190,7 @@ def build_trunk(config) -> DiTTrunk:
         route_mixer_channels=int(m.route_mixer_channels),
         preproj_hidden=int(m.preproj_hidden),
         ego_status=ego_status_channels(m.get("ego_status", "")),
+        cpu_kernels=uses_cpu_kernels(config),
     )
 
 
@@ -401,23 +414,13 @@ def replicate_head(params: Params, config, source: str) -> dict:
 # ----------------------------------------------------------------------------------------------------------------
 
 
-# PRNG implementation of the dropout masks. The caller's key (any implementation) is hashed into a key of this one.
-# With the default threefry every dropout site compiles a large kernel and dominates the training forward pass on
-# CPU (measured at the fixture config, batch 2: compile 9.7 s -> 4.5 s, run 208 ms -> 129 ms with unsafe_rbg; the
-# reference likewise spends ~44 % of its CPU step in dropout RNG). Only the mask stream changes; a given key still
-# gives the same masks.
-DROPOUT_PRNG_IMPL = "unsafe_rbg"
-
-
-def _dropout_rngs(train: bool, rng: Optional[jax.Array]) -> dict:
+def _dropout_rngs(config, train: bool, rng: Optional[jax.Array]) -> dict:
+    """The ``rngs`` of a module call: none in eval mode, else ``rng`` as the ``'dropout'`` stream."""
     if not train:
         return {}
     if rng is None:
         raise ValueError("train=True needs an rng (dropout / DropPath)")
-    if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) and jax.random.key_impl(rng) == DROPOUT_PRNG_IMPL:
-        return {"dropout": rng}
-    key_data = jax.random.bits(rng, (4,), jnp.uint32)  # an unsafe_rbg key is 4 x uint32
-    return {"dropout": jax.random.wrap_key_data(key_data, impl=DROPOUT_PRNG_IMPL)}
+    return {"dropout": cpu_kernels.dropout_key(rng) if uses_cpu_kernels(config) else rng}
 
 
 def _flatten_intermediates(tree) -> dict[str, jax.Array]:
@@ -458,7 +461,7 @@ def encode(
     inputs = [jnp.asarray(scene[k]) for k in SCENE_KEYS[1:6]]
     module = build_encoder(config)
     variables = {"params": params["encoder"]}
-    rngs = _dropout_rngs(train, rng)
+    rngs = _dropout_rngs(config, train, rng)
     if return_intermediates:
         (encoding, invalid), state = module.apply(variables, *inputs, train=train, rngs=rngs, mutable=["intermediates"])
     else:
@@ -512,7 +515,7 @@ def precompute_condition(
     variables = {"params": params["decoder"]["trunk"]}
     route_encoding, cross_key_values = trunk.apply(
         variables, enc.route_lanes, enc.encoding, enc.ego_state, train, method=DiTTrunk.condition,
-        rngs=_dropout_rngs(train, rng)
+        rngs=_dropout_rngs(config, train, rng)
     )
     batch = route_encoding.shape[0]
     ego_valid = jnp.zeros((batch, 1), bool)
@@ -611,7 +614,7 @@ def trunk_forward(
     t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), (batch,))
     trunk = build_trunk(config)
     variables = {"params": params["decoder"]["trunk"]}
-    rngs = _dropout_rngs(train, rng)
+    rngs = _dropout_rngs(config, train, rng)
     if return_intermediates:
         (y, modulations), time_state = trunk.apply(
             variables, t, cond.route_encoding, method=DiTTrunk.step_condition, mutable=["intermediates"]
@@ -624,20 +627,8 @@ def trunk_forward(
         features, state = trunk.apply(variables, *args, rngs=rngs, mutable=["intermediates"])
         intermediates = {**_flatten_intermediates(time_state["intermediates"]),
                          **_flatten_intermediates(state["intermediates"])}
-        return TrunkOutput(features, y), intermediates
-    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y)
-
-
-# XLA:CPU multiplies a matrix of few rows by a weight matrix markedly faster when the row count is a multiple of 4:
-# [12, 192] x [192, 768] then [768, 192] takes 66 us against 78 us for 11 rows (and 73 for 10), so a batch-1 plan's
-# 11 agents (ego + 10 neighbours) cost more than 12 would (BUILD_NOTES, Model, session 18).
-MATMUL_ROW_MULTIPLE = 4
-
-
-def _aligning_agents(batch: int, agents: int) -> int:
-    """How many agents to append so that batch x agents (the rows of every DiT matmul) is a multiple of
-    :data:`MATMUL_ROW_MULTIPLE`."""
-    return -agents % (MATMUL_ROW_MULTIPLE // math.gcd(batch, MATMUL_ROW_MULTIPLE))
+        return TrunkOutput(features, y, uses_cpu_kernels(config)), intermediates
+    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y, uses_cpu_kernels(config))
 
 
 def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
@@ -653,11 +644,15 @@ def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
         x0 prediction [B, P, 1 + future_len, 4].
     """
     output_dim = head_params["proj_4"]["kernel"].shape[-1]
-    features = trunk_out.features
-    batch, agents = features.shape[:2]
-    # The head acts on every token alone, so zero rows appended for the matmuls' sake change nothing else.
-    features = jnp.pad(features, ((0, 0), (0, _aligning_agents(batch, agents)), (0, 0)))
-    out = FinalLayer(output_dim).apply({"params": head_params}, features, trunk_out.condition)[:, :agents]
+    head = FinalLayer(output_dim, cpu_kernels=trunk_out.cpu_kernels)
+
+    def run(features):
+        return head.apply({"params": head_params}, features, trunk_out.condition)
+
+    if trunk_out.cpu_kernels:
+        out = cpu_kernels.on_aligned_rows(run, trunk_out.features)
+    else:
+        out = run(trunk_out.features)
     return out.reshape(out.shape[:2] + (-1, 4))
 
 
@@ -704,25 +699,14 @@ def apply_selected_head(params: Params, config, trunk_out: TrunkOutput, strategy
     return jnp.take_along_axis(all_heads, picked, axis=0)[0]
 
 
-def _denoise_with_aligned_rows(finish: Callable[[TrunkOutput], jax.Array], params: Params, config,
-                               cond: ConditionLike, x_t: jax.Array, t: jax.Array, train: bool,
-                               rng: Optional[jax.Array]) -> jax.Array:
-    """``finish(trunk_forward(...))``, the trunk run with the agent axis padded so that batch x agents is a multiple
-    of :data:`MATMUL_ROW_MULTIPLE`, the padding sliced off the [..., B, P, 1 + F, 4] result of ``finish`` (heads).
-
-    The padded agents are zero trajectories masked as self-attention keys, so every real agent's output is what it
-    is without them (masked keys get exactly zero weight; the cross-attention, the MLPs and the head act on each
-    token alone). Only in eval mode: in training the padding would reshape the attention-dropout masks, and a
-    training batch of 32 scenes is aligned anyway.
-    """
-    batch, agents = x_t.shape[:2]
-    pad = _aligning_agents(batch, agents)
-    if train or pad == 0:
+def _trunk_then(finish: Callable[[TrunkOutput], jax.Array], params: Params, config, cond: ConditionLike,
+                x_t: jax.Array, t: jax.Array, train: bool, rng: Optional[jax.Array]) -> jax.Array:
+    """``finish(trunk_forward(...))``: the trunk, then heads giving [..., B, P, 1 + F, 4]; with the CPU kernels an
+    eval-mode call runs on agent rows padded to a multiple of 4 (:func:`cpu_kernels.on_aligned_agent_rows`)."""
+    if train or not uses_cpu_kernels(config):
         return finish(trunk_forward(params, config, cond, x_t, t, train=train, rng=rng))
-    cond, rng = _as_condition(params, config, cond, train, rng)
-    x_t = jnp.pad(x_t, ((0, 0), (0, pad), (0, 0), (0, 0)))
-    cond = cond.replace(self_attn_mask=jnp.pad(cond.self_attn_mask, ((0, 0), (0, pad)), constant_values=True))
-    return finish(trunk_forward(params, config, cond, x_t, t, rng=rng))[..., :agents, :, :]
+    cond, _ = _as_condition(params, config, cond, train, rng)
+    return cpu_kernels.on_aligned_agent_rows(lambda c, x: finish(trunk_forward(params, config, c, x, t)), cond, x_t)
 
 
 def denoise(
@@ -752,7 +736,7 @@ def denoise(
     Returns:
         x0 prediction [B, P, 1 + future_len, 4] (index 0 included, as the network outputs it).
     """
-    return _denoise_with_aligned_rows(lambda trunk_out: apply_selected_head(params, config, trunk_out, strategy_id),
+    return _trunk_then(lambda trunk_out: apply_selected_head(params, config, trunk_out, strategy_id),
                                       params, config, cond, x_t, t, train, rng)
 
 
@@ -770,7 +754,7 @@ def denoise_all_heads(
 
     Note each head's x0 is evaluated at the same x_t; a per-strategy solver still needs one trajectory per head.
     """
-    return _denoise_with_aligned_rows(functools.partial(apply_all_heads, params, config), params, config, cond, x_t,
+    return _trunk_then(functools.partial(apply_all_heads, params, config), params, config, cond, x_t,
                                       t, train, rng)
 
 
@@ -790,7 +774,7 @@ def denoise_with_head(
     Differentiating w.r.t. ``head_params`` still propagates through x_t into the (frozen) trunk, as a sampler
     unrolled over several steps requires.
     """
-    return _denoise_with_aligned_rows(functools.partial(apply_head, head_params), params, config, cond, x_t, t,
+    return _trunk_then(functools.partial(apply_head, head_params), params, config, cond, x_t, t,
                                       train, rng)
 
 
