@@ -164,3 +164,25 @@ def test_by_config_reuses_the_built_function_for_equal_contents(monkeypatch):
     assert len(built) == 4
     build(config(width=16), "aggressive")
     assert built[-1] == (16, "aggressive") and len(built) == 5
+
+
+def test_workdir_check_accepts_fields_added_since_and_refuses_changed_ones(tmp_path):
+    """A run saved before the library gained a field (here ``diffusion.guidance``, whose default is the earlier
+    behaviour) resumes; so does one saved with the other CPU-kernel choice; a changed field is refused by name."""
+    from mdiff_jax.config import get_base_config
+    from mdiff_jax.training import run_dir
+
+    config = get_base_config()
+    run_dir.write_config(tmp_path, config)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    del saved["diffusion"]["guidance"]
+    saved["model"]["cpu_kernels"] = not config.model.cpu_kernels
+    (tmp_path / "config.json").write_text(json.dumps(saved))
+    run_dir.check_workdir(config, tmp_path)
+    config.diffusion.guidance = "collision"  # a non-default value the saved run did not have
+    with pytest.raises(ValueError, match=r"diffusion\.guidance"):
+        run_dir.check_workdir(config, tmp_path)
+    config.diffusion.guidance = ""
+    config.diffusion.num_steps = 5
+    with pytest.raises(ValueError, match=r"diffusion\.num_steps"):
+        run_dir.check_workdir(config, tmp_path)

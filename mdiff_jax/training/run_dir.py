@@ -18,9 +18,13 @@ import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
 
+from mdiff_jax.config import get_base_config
 from mdiff_jax.training.checkpoint import CHECKPOINT_DIR, STATE_ITEM, Checkpointer
 
 CONFIG_FILE = "config.json"
+# Fields that choose how the same model is computed, not what it is (kernels on or off agree to rounding): a run
+# may resume under either.
+IMPLEMENTATION_FIELDS = {"model": ("cpu_kernels",)}
 INIT_FILE = "init.json"  # {"init": the run directory this run's parameters came from, ...}
 
 
@@ -59,8 +63,17 @@ def check_workdir(config, workdir, keys=("model", "data", "diffusion"), allowed=
     if saved.exists():
         before = json.loads(saved.read_text())
         now = json.loads(config.to_json())
+        defaults = json.loads(get_base_config().to_json())
         for key in keys:
             old, new = before.get(key), now.get(key)
+            if isinstance(old, dict) and isinstance(defaults.get(key), dict):
+                # A field added to the library after the run was made holds its default there: a default that
+                # reproduces the earlier behaviour, so the run is the same run.
+                old = {**{k: v for k, v in defaults[key].items() if k not in old}, **old}
+            if isinstance(old, dict) and isinstance(new, dict):
+                for field in IMPLEMENTATION_FIELDS.get(key, ()):
+                    old.pop(field, None)
+                    new.pop(field, None)
             if old == new:
                 continue
             if isinstance(old, dict) and isinstance(new, dict):
