@@ -8,8 +8,10 @@ and diffusion settings are used. ``--config.strategy`` is a head, comma-separate
 base), trained one after another into one workdir. A workdir with checkpoints is resumed (finished strategies are
 not rerun). With ``--config.selection.every=N`` (``grpo_tiny``: 20) each strategy keeps the EMA head whose own
 reward on ``selection.validation_scenes`` held-back training scenes was the best, scored every N steps
-(``--config.selection.every=0``: the last head). Writes ``config.json``, ``metrics.jsonl``,
-``results/<strategy>.json``, ``summary.json`` and ``checkpoints/`` (loadable by ``experiments.evaluate --workdir``).
+(``--config.selection.every=0``: the last head). Each step samples its groups once with pi_old and takes
+``--config.grpo.updates_per_batch`` updates on them. Writes ``config.json``, ``metrics.jsonl`` (per logged step: each
+reward term's mean, ratio mean / std / min / max, clip fraction, ``kl_old``, ``kl_ref``), ``results/<strategy>.json``,
+``summary.json`` and ``checkpoints/`` (loadable by ``experiments.evaluate --workdir``).
 """
 
 from __future__ import annotations

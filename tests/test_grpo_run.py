@@ -79,13 +79,18 @@ def test_outputs_name_every_figure_and_the_data_is_reused(runs):
     assert [(r["strategy"], r["strategy_step"]) for r in records] == [
         (s, k) for s in TRAINED for k in (1, 2, 3)]
     assert [r["old_policy_synced"] for r in records[:3]] == [False, True, False]  # steps_per_epoch = 2
-    for key in ("reward_mean", "reward_std", "adv_mean", "adv_std", "adv_abs_mean", "ratio_mean", "ratio_min",
-                "ratio_max", "clip_fraction", "kl_old", "degenerate_fraction", "head_grad_norm", "loss",
-                "examples_per_sec"):
+    for key in ("reward_mean", "reward_std", "adv_mean", "adv_std", "adv_abs_mean", "ratio_mean", "ratio_std",
+                "ratio_min", "ratio_max", "ratio_dev_first", "clip_fraction", "clip_fraction_mean", "kl_old",
+                "kl_ref", "degenerate_fraction", "head_grad_norm", "loss", "examples_per_sec"):
         assert all(np.isfinite(r[key]) for r in records), key
     for term in ("velocity", "acceleration", "following_distance", "collision", "off_road", "speeding"):
         assert f"reward/{term}_mean" in records[0] and f"reward/{term}_std" in records[0], term
-    assert records[0]["ratio_mean"] == 1.0 and records[0]["clip_fraction"] == 0.0  # on-policy first step
+    # Each step samples once with pi_old and updates grpo_tiny's updates_per_batch times on those groups: its first
+    # update is on-policy when pi_old was synchronised before it (steps 1 and 3 of each strategy), not otherwise.
+    assert [r["ratio_dev_first"] <= 1e-5 for r in records[:3]] == [True, False, True]
+    assert all(max(r["ratio_max"] - 1.0, 1.0 - r["ratio_min"]) > 1e-5 for r in records)  # the later updates'
+    assert records[0]["kl_ref"] == pytest.approx(records[0]["kl_old"], rel=1e-5)  # pi_ref == pi_old at step 1
+    assert all(r["kl_old"] > 0 for r in records)
 
     summary = json.loads((work / "summary.json").read_text())
     assert summary["strategy"] == "aggressive,conservative" and list(summary["strategies"]) == list(TRAINED)

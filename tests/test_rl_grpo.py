@@ -1,8 +1,9 @@
 """GRPO of one head on a toy setup (tiny model, small data layout, 2 scenes, G = 8).
 
-Three compiled steps serve the whole file: the paper's trajectory-level Gaussian ratio (velocity-only reward, a
+Three compiled steps serve most of the file: the paper's trajectory-level Gaussian ratio (velocity-only reward, a
 large learning rate so that a few steps show learning), the per-step ratio (the default explicit weights) and the
-trajectory ratio under the ``grpo_tiny`` recipe (DCT-basis fit, DDIM rollouts, last-step gradient, SGD).
+trajectory ratio under the ``grpo_tiny`` recipe (DCT-basis fit, DDIM rollouts, last-step gradient, SGD). Each step
+takes two updates on its groups (``updates_per_batch``): the first on-policy, the second off-policy.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from mdiff_jax.rl import grpo, masking
 
 STRATEGY = "aggressive"
 G, B = 8, 2
+UPDATES = 2  # updates per sampled batch
 
 
 # The grpo_tiny recipe (experiments/configs/grpo_tiny.py) on the trajectory ratio: DCT-basis fit, deterministic
@@ -37,6 +39,7 @@ def toy_config(ratio: str) -> ml_collections.ConfigDict:
     recipe = ratio == DCT_RECIPE
     ratio = "trajectory_gaussian" if recipe else ratio
     c.grpo.group_size, c.grpo.mc_samples, c.grpo.ratio, c.grpo.kl_beta = G, 4, ratio, 0.01
+    c.grpo.updates_per_batch = UPDATES
     if recipe:
         c.grpo.trajectory_basis, c.grpo.trajectory_basis_size = "dct", 4
         c.grpo.eta, c.grpo.mc_resim_steps, c.grpo.optimizer = 0.0, 1, "sgd"
@@ -150,7 +153,8 @@ def test_config_is_validated_at_factory_time():
         grpo.make_grpo_step(config, STRATEGY)
     with pytest.raises(ValueError, match="sporty"):
         grpo.make_grpo_step(toy_config("per_step"), "sporty")
-    for field, value in (("optimizer", "adam"), ("trajectory_basis", "fourier"), ("trajectory_basis_size", 0)):
+    for field, value in (("optimizer", "adam"), ("trajectory_basis", "fourier"), ("trajectory_basis_size", 0),
+                         ("updates_per_batch", 0), ("steps_per_epoch", -1)):
         config = toy_config(DCT_RECIPE)
         config.grpo[field] = value
         with pytest.raises(ValueError, match=f"grpo.{field}"):
@@ -189,13 +193,19 @@ def test_dct_coordinates_are_an_orthonormal_projection_of_the_ego_xy():
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def test_on_policy_ratio_is_one(setup):
+def test_on_policy_ratio_is_one_and_the_second_update_is_off_policy(setup):
     config, params, step, batch = setup
     state = grpo.init_grpo_state(config, params, STRATEGY, jax.random.key(0))
     _, metrics = step(state, batch)
-    assert abs(float(metrics["ratio_min"]) - 1.0) <= 1e-5 and abs(float(metrics["ratio_max"]) - 1.0) <= 1e-5
-    assert float(metrics["clip_fraction"]) == 0.0
-    np.testing.assert_allclose(metrics["kl"], 0.0, atol=1e-6)  # reference head == old head == current head
+    assert float(metrics["ratio_dev_first"]) <= 1e-5  # the first update: head == pi_old
+    # The second update sees the groups sampled before the first one: the ratio has left 1 (on the toy trajectory
+    # setups, whose sigma_MC sits at the floor, far enough that the log-ratio clamp binds).
+    assert max(float(metrics["ratio_max"]) - 1.0, 1.0 - float(metrics["ratio_min"])) > 1e-4
+    assert float(metrics["kl_old"]) > 0.0
+    # pi_ref == pi_old at the first batch, so the two KLs are the same computation.
+    np.testing.assert_allclose(metrics["kl_ref"], metrics["kl_old"], rtol=1e-6, atol=1e-9)
+    # The first update clips nothing (rho = 1 exactly), so the mean over the two is half the second's.
+    np.testing.assert_allclose(metrics["clip_fraction_mean"], float(metrics["clip_fraction"]) / UPDATES, atol=1e-7)
     assert float(metrics["degenerate_fraction"]) < 1.0 and float(metrics["head_grad_norm"]) > 0
     assert all(np.isfinite(v) for v in jax.tree.leaves(metrics))
     if config.grpo.ratio == "per_step":  # default explicit weights: every term is reported
@@ -203,7 +213,7 @@ def test_on_policy_ratio_is_one(setup):
             assert f"reward/{name}_mean" in metrics
 
 
-def test_only_the_head_changes_and_the_ratio_moves_off_policy(setup):
+def test_only_the_head_changes_and_pi_old_stays_until_synced(setup):
     config, params, step, batch = setup
     state = grpo.init_grpo_state(config, params, STRATEGY, jax.random.key(1))
     before = host({"params": state["params"], "ema_params": state["ema_params"]})
@@ -222,10 +232,42 @@ def test_only_the_head_changes_and_the_ratio_moves_off_policy(setup):
                 assert np.array_equal(old[path].view(np.uint32), new[path].view(np.uint32)), (which, path)
     assert sum(a.size for a in masking.opt_state_arrays(state["opt_state"]) if a.ndim) == head_size
     assert int(state["step"]) == 3
-    assert max(abs(float(metrics["ratio_min"]) - 1.0), abs(float(metrics["ratio_max"]) - 1.0)) > 1e-4
+    assert float(metrics["ratio_dev_first"]) > 1e-5  # the third batch's first update is off-policy: no sync yet
     state = grpo.sync_old_policy(state, STRATEGY)
     head = state["params"]["decoder"]["heads"][STRATEGY]
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), state["old_head"], head))
+
+
+def test_an_update_moves_a_samples_per_step_likelihood_with_the_sign_of_its_advantage():
+    """One optimiser step with a single non-zero advantage, on sample (i, b) of a per-step rollout: A = +1 raises
+    that sample's log-likelihood of its own denoising steps (summed over the steps), A = -1 lowers it, by about as
+    much: a small SGD step changes it by +-(first-order term) - (curvature term), and at lr 1e-3 the curvature of
+    the Gaussian log-density made the two differ by 34 % (+3.79 / -5.74); at 1e-4 (used here) by 4 %
+    (+0.467 / -0.487), the curvature term scaling as lr^2 against lr."""
+    config, params, _, batch = setup_for("per_step")
+    c = config.copy_and_resolve_references()
+    c.grpo.optimizer, c.grpo.learning_rate, c.grpo.kl_beta = "sgd", 1e-4, 0.0
+    head = masking.get_head(params, STRATEGY)
+    rollout = grpo.make_rollout(c)
+    sampler = grpo._prepare(params, c, batch)
+    old = grpo.Rollout(*grpo._sample_members(rollout, sampler, head, jax.random.split(jax.random.key(3), G), True))
+    update = grpo._make_update(c, STRATEGY)
+    opt_state = grpo.make_grpo_optimizer(c, params, STRATEGY).init(params)
+
+    @jax.jit
+    def updated_log_likelihood(adv):
+        loss_fn = grpo._per_step_loss(c, old, adv, head, head)
+        (new_params, _, _), _ = update((params, params, opt_state), loss_fn)
+        return grpo.per_step_log_probs(c, old.traj, masking.get_head(new_params, STRATEGY))  # [G, K, B]
+
+    before = grpo.per_step_log_probs(c, old.traj, head)
+    i, b = 3, 1
+    delta = {}
+    for sign in (1.0, -1.0):
+        after = updated_log_likelihood(jnp.zeros((G, B)).at[i, b].set(sign))
+        delta[sign] = float(jnp.sum(after[i, :, b] - before[i, :, b]))
+    assert delta[1.0] > 0 > delta[-1.0], delta
+    np.testing.assert_allclose(delta[1.0], -delta[-1.0], rtol=0.2)
 
 
 def _rewarded_speeds(config, params, step, batch, steps: int = 6) -> list[float]:

@@ -230,12 +230,22 @@ def test_unknown_term_is_named():
 
 def test_default_weights_validate_for_every_strategy_and_design():
     cfg = rl_config.reward_config()
-    for design in ("explicit", "implicit"):
+    for design in ("explicit", "implicit"):  # this port's designs: safety penalties everywhere
         cfg.design = design
         for strategy in ("base", "aggressive", "conservative", "comfortable"):
             weights = rewards.strategy_weights(cfg, strategy)
             assert weights["collision"] < 0 and weights["off_road"] < 0 and weights["speeding"] < 0
     assert rewards.strategy_weights(cfg, "aggressive")["velocity"] > 0
+    # The paper's form: only the four terms it names, with the explicit design's weights on them.
+    cfg.design = "paper"
+    for strategy in ("base", "aggressive", "conservative", "comfortable"):
+        weights = rewards.strategy_weights(cfg, strategy)
+        assert set(weights) <= set(rl_config.PAPER_TERMS) and not set(weights) & set(rl_config.UNNAMED_TERMS)
+        explicit = rl_config.EXPLICIT_WEIGHTS[strategy]
+        assert weights == {t: w for t, w in explicit.items() if t in rl_config.PAPER_TERMS}
+    assert rewards.strategy_weights(cfg, "comfortable") == {"acceleration": -1.0, "jerk": -0.2}
+    assert set(rl_config.PAPER_TERMS) | set(rl_config.UNNAMED_TERMS) == set(rewards.TERMS)
+    cfg.design = "explicit"
     cfg.design = "bogus"
     with pytest.raises(ValueError, match="design"):
         rewards.strategy_weights(cfg, "aggressive")

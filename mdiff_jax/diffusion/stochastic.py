@@ -1,4 +1,5 @@
-"""Stochastic DDIM-eta sampler with per-step Gaussian log-probabilities (for GRPO rollouts).
+"""The package's stochastic DDIM-eta sampler with per-step Gaussian log-probabilities (GRPO's rollouts and the
+stochastic-sampler rewards of evaluation, both through ``mdiff_jax.rl.grpo``).
 
 The paper's Eq. 3 writes one discrete reverse step x_{t-dt} from the score of Eq. 2, s_theta = (alpha_t x0_hat -
 x_t)/sigma_t^2. Its deterministic part is exactly the DDIM step alpha_s x0_hat + sigma_s eps_hat (s = t - dt,
@@ -24,7 +25,7 @@ is reset after every step; it has zero variance and is excluded from the log-pro
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +42,9 @@ _LOG_2PI = 1.8378770664093453
 class StochasticTrajectory(NamedTuple):
     """Per-step record of a stochastic rollout; K = num_steps + 1 steps (the last is the deterministic denoise).
 
+    With ``record_agents=n`` the agent axis P of ``x_t``, ``x_s`` and ``mu`` holds the first n agents only; a
+    rollout of a sub-range of the steps (``start``, ``stop``) records those K' steps.
+
     Attributes:
         x_t: [K, B, P, 1 + T, D] network input of each step (index 0 = current state).
         x_s: [K, B, P, 1 + T, D] step result after the current-state reset (x_s[k] = x_t[k + 1]).
@@ -48,6 +52,9 @@ class StochasticTrajectory(NamedTuple):
         sigma: [K, B] Gaussian std sigma_eta of each step (0 for the last step, or every step when eta = 0).
         t: [K] times at which the network was evaluated.
         s: [K] target times of each step (last = 0).
+        log_prob: [K, B] log N(x_s; mu, sigma^2) of each step over the recorded agents' future dims
+            (`step_log_prob`, sum; 0 on deterministic steps).
+        aux: what a ``has_aux`` denoiser returned beside x0_hat at each step, stacked on a leading [K] axis.
     """
 
     x_t: Array
@@ -56,6 +63,8 @@ class StochasticTrajectory(NamedTuple):
     sigma: Array
     t: Array
     s: Array
+    log_prob: Optional[Array] = None
+    aux: Any = None
 
 
 def step_times(sde: VPSDE, num_steps: int, t_T: float = 1.0, t_0: float = 1e-3) -> tuple[Array, Array]:
@@ -149,41 +158,72 @@ def sample(
     eta: float = 1.0,
     t_T: float = 1.0,
     t_0: float = 1e-3,
-) -> tuple[Array, StochasticTrajectory]:
+    *,
+    record: bool = True,
+    record_agents: Optional[int] = None,
+    has_aux: bool = False,
+    start: int = 0,
+    stop: Optional[int] = None,
+    remat: bool = False,
+) -> tuple[Array, Optional[StochasticTrajectory]]:
     """Stochastic DDIM-eta rollout in one `lax.scan` (num_steps + 1 network evaluations).
 
-    Pure and jittable; `denoise_fn`, `sde`, `num_steps`, `eta` (`config.diffusion.ddim_eta`), `t_T`, `t_0` are meant
-    to be static (eta may also be traced).
+    The one stochastic sampler of the package: GRPO samples its groups with it and scores them with the same
+    `reverse_step_mean_std`, and evaluation's stochastic rewards come from it. Pure and jittable; `denoise_fn`,
+    `sde`, `num_steps`, `eta` (`config.diffusion.ddim_eta` / `config.grpo.eta`), `t_T`, `t_0` and the keyword
+    options are meant to be static (eta may also be traced).
+
+    The noise of step k is ``normal(split(rng, num_steps + 1)[k])`` whatever sub-range runs, so a rollout split
+    into ``stop=r`` and ``start=r`` (from the first part's result) reproduces the whole one, and two denoisers
+    given the same ``rng`` and ``x_T`` see the same noise (common random numbers).
 
     Args:
-        denoise_fn: x0 predictor (x_t [B, P, 1 + T, D], t [B]) -> x0_hat.
+        denoise_fn: x0 predictor (x_t [B, P, 1 + T, D], t [B]) -> x0_hat, or -> (x0_hat, aux) with ``has_aux``.
         rng: PRNG key; one subkey per step.
-        x_T: [B, P, 1 + T, D] initial sample (`dpm_solver.initial_noise`).
+        x_T: [B, P, 1 + T, D] initial sample (`dpm_solver.initial_noise`), or the state entering step ``start``.
         current_states: [B, P, D] normalized current states (hard constraint).
         sde: noise schedule.
         num_steps: N stochastic steps on the logSNR grid.
         eta: 0 = deterministic DDIM, 1 = DDPM posterior.
         t_T: start time.
         t_0: end time and denoise-to-zero evaluation time.
+        record: return the per-step record (else None: nothing per step is kept).
+        record_agents: keep only the first n agents in the record's x_t, x_s, mu and log_prob (1 = the ego).
+        has_aux: ``denoise_fn`` also returns a pytree, recorded per step in ``StochasticTrajectory.aux``.
+        start: first step to run (0 .. num_steps).
+        stop: one past the last step to run (default num_steps + 1).
+        remat: `jax.checkpoint` each step (memory of a differentiated rollout).
 
     Returns:
-        (x0 [B, P, 1 + T, D] final samples, `StochasticTrajectory`).
+        (x [B, P, 1 + T, D] the state after step ``stop - 1``: the final sample for a whole rollout,
+        `StochasticTrajectory` or None).
     """
     t_steps, s_steps = step_times(sde, num_steps, t_T, t_0)
     keys = jax.random.split(rng, num_steps + 1)
+    window = slice(start, stop)
     batch = x_T.shape[0]
 
     def step(x, inputs):
         t, s, key = inputs
-        x0_hat = denoise_fn(x, jnp.full((batch,), t, jnp.float32)).astype(x.dtype)
-        mu, sigma = reverse_step_mean_std(x, x0_hat, t, s, eta, sde)
+        out = denoise_fn(x, jnp.full((batch,), t, jnp.float32))
+        x0_hat, aux = out if has_aux else (out, None)
+        mu, sigma = reverse_step_mean_std(x, x0_hat.astype(x.dtype), t, s, eta, sde)
         z = jax.random.normal(key, x.shape, x.dtype)
         x_s = apply_current_state(mu + expand_time(sigma, x) * z, current_states)
-        return x_s, (x, x_s, mu, sigma)
+        if not record:
+            return x_s, None
+        kept = (x, x_s, mu) if record_agents is None else tuple(a[:, :record_agents] for a in (x, x_s, mu))
+        return x_s, (*kept, sigma, step_log_prob(kept[1], kept[2], sigma), aux)
 
+    if remat:
+        step = jax.checkpoint(step)
+    inputs = (t_steps[window], s_steps[window], keys[window])
     x_init = apply_current_state(x_T.astype(jnp.float32), current_states)
-    x0, (xs_t, xs_s, mus, sigmas) = jax.lax.scan(step, x_init, (t_steps, s_steps, keys))
-    return x0, StochasticTrajectory(xs_t, xs_s, mus, sigmas, t_steps, s_steps)
+    x, rec = jax.lax.scan(step, x_init, inputs)
+    if not record:
+        return x, None
+    xs_t, xs_s, mus, sigmas, log_probs, aux = rec
+    return x, StochasticTrajectory(xs_t, xs_s, mus, sigmas, inputs[0], inputs[1], log_probs, aux)
 
 
 def trajectory_log_probs(

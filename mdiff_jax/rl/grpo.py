@@ -3,44 +3,49 @@
 One jitted step per batch of B scenes (``make_grpo_step(config, strategy)``):
 
 1. Encode once (frozen: ``stop_gradient``; route encoding and cross-attention K/V once, shared by every rollout).
-2. Sample G trajectories per scene from the frozen OLD head with the DDIM-eta sampler
-   (``diffusion.stochastic.reverse_step_mean_std``, the single implementation of a step), vmapped over the group:
-   the trunk sees G x B scenes per step. Each group member's noise (x_T and the per-step z) comes from one key, so
-   it can be replayed exactly (common random numbers).
+2. Sample G trajectories per scene ONCE with the frozen OLD head pi_old, with the package's one stochastic sampler
+   (``diffusion.stochastic.sample``: DDIM-eta, per-step x_t, x_s, mean, sigma and log-prob), vmapped over the
+   group: the trunk sees G x B scenes per step. Each group member's noise (x_T and the per-step z) comes from one
+   key, so it can be replayed exactly (common random numbers).
 3. Rewards (``rl.rewards``, the strategy's weighting) on the ego plan in metres; group-normalised advantages
    A_i = (r_i - mean) / (std + eps) (Eq. 8), clipped to +-adv_clip; a (near) constant group gets A = 0 exactly.
-4. Ratio, one of (``config.grpo.ratio``):
+4. ``grpo.updates_per_batch`` = U gradient steps on those same groups and advantages (PPO's epochs over one batch),
+   pi_old held fixed: the first update is on-policy (rho = 1), the later ones see rho != 1, and the clip acts.
+   The training loop then synchronises pi_old (:func:`sync_old_policy`, every ``grpo.steps_per_epoch`` batches).
+5. The likelihood ratio of each update, selected by ``config.grpo.ratio``:
 
    * ``'trajectory_gaussian'`` (the paper's, Eq. 11-12): p(tau | q) ~ N(tau; mu_MC, sigma_MC^2), fitted per
-     coordinate of the ego future (80 x 4 normalised values, waypoint 0 excluded) over S Monte Carlo samples.
-     The S samples under the current head replay the first S group members' noises, so with head == old head
-     both fits coincide and rho = 1; sigma_MC >= sigma_floor. The old samples tau_i are constants; the gradient
-     reaches the head through mu_theta, sigma_theta, i.e. through all sampler steps, with the frozen trunk on the
-     backward path (activations only). ``mc_resim_steps = k > 0`` re-simulates only the last k steps, restarted
-     from the old chains' states (truncated backprop as in DRaFT-K; still rho = 1 on-policy, an approximation
-     off-policy). KL(pi_theta || pi_ref) is the closed form between the fitted diagonal Gaussians; it needs S
-     rollouts under the reference head and is computed only when kl_beta > 0.
-   * ``'per_step'`` (family A: DDPO / Flow-GRPO): rho_{i,k} = p_theta(x_s | x_t) / p_old(x_s | x_t) for every
-     stochastic step of the stored rollout (ego future dims, sigma >= sigma_floor in the density). Because the
-     trunk is frozen, its features at the stored x_t are the same under every head: the rollout keeps the ego
-     token's trunk output and the loss only re-applies heads to it (no trunk work in the loss at all). KL to the
-     reference is ||mu_theta - mu_ref||^2 / (2 sigma^2) per step.
+     coordinate of the ego future (``trajectory_basis``: 80 x 4 normalised waypoint values, waypoint 0 excluded,
+     or the slowest DCT components of x, y) over S = ``mc_samples`` Monte Carlo samples. The S samples under the
+     current head replay the first S group members' noises, so with head == old head both fits coincide and
+     rho = 1; sigma_MC >= sigma_floor. The old samples tau_i are constants; the gradient reaches the head through
+     mu_theta, sigma_theta, i.e. through the sampler steps, with the frozen trunk on the backward path
+     (activations only). ``mc_resim_steps = k > 0`` re-simulates only the last k steps, restarted from the old
+     chains' states (truncated backprop as in DRaFT-K; still rho = 1 on-policy, an approximation off-policy).
+     Works with any ``eta`` (0: deterministic rollouts, the group differs in x_T only).
+   * ``'per_step'`` (family A: DDPO / Flow-GRPO): rho_{i,k} = p_theta(x_s | x_t) / p_old(x_s | x_t), the exact
+     Gaussian of every stochastic step of the stored rollout (ego future dims, sigma >= sigma_floor in the
+     density); needs ``eta > 0``. Because the trunk is frozen, its features at the stored x_t are the same under
+     every head: the rollout records the ego token's trunk output (the sampler's ``aux``) and the loss only
+     re-applies heads to it (no trunk work in the loss at all).
 
-5. Clipped objective L = -mean min(rho A, clip(rho, 1 - eps, 1 + eps) A) + beta KL (Eq. 9-10), a function of the
-   head that ``jax.grad`` differentiates w.r.t. the whole parameter tree: it reads only the head from it (encoder,
-   trunk and the other heads run from the closed-over pre-trained parameters), so the gradient is zero off the head
-   and no backbone parameter gradient is ever built.
-6. ``masking.head_optimizer`` update (``optax.masked`` clip + AdamW on the head, ``optax.masked`` set_to_zero on the
-   rest, no state for frozen leaves), applied to the head's leaves only; EMA of the head after every step. The old head is synchronised by
-   :func:`sync_old_policy`, which the training loop calls after each epoch (Algorithm 2's last line).
+6. Clipped objective L = -mean min(rho A, clip(rho, 1 - eps, 1 + eps) A) + beta KL(pi_theta || pi_ref)
+   (Eq. 9-10), a function of the head that ``jax.grad`` differentiates w.r.t. the whole parameter tree: it reads only
+   the head from it (encoder, trunk and the other heads run from the closed-over pre-trained parameters), so the
+   gradient is zero off the head and no backbone parameter gradient is ever built. KL: the closed form between the
+   fitted diagonal Gaussians (trajectory ratio) or ||mu_theta - mu_ref||^2 / (2 sigma^2) per step (per-step ratio);
+   the same forms against pi_old are logged as ``kl_old``.
+7. ``masking.head_optimizer`` update (``optax.masked`` clip + AdamW / SGD on the head, ``optax.masked``
+   set_to_zero on the rest, no state for frozen leaves), applied to the head's leaves only; EMA of the head after
+   every update.
 
 State: ``{'params', 'ema_params', 'opt_state', 'old_head', 'ref_head', 'step', 'rng'}`` (a dict pytree; every leaf
-outside the head is passed through unchanged, bitwise).
+outside the head is passed through unchanged, bitwise). ``step`` counts batches.
 
 Cost of a step in G x B sampling passes (one pass = num_steps + 1 trunk + head evaluations), plus rewards:
-per_step = 1 + head-only work on the ego token (5 head applications per step and sample: new forward and backward,
-old, reference); trajectory_gaussian = 1 + (S/G) (k/K) x (forward + backward, about 3 forward passes), + (S/G)
-(k/K) when kl_beta > 0, with k = K for the whole chain. :func:`benchmark` measures it.
+per_step = 1 + head-only work on the ego token (per update: new forward and backward; once: old and reference);
+trajectory_gaussian = 1 + (S/G) (k/K) (the reference fit, forward only) + U (S/G) (k/K) x (forward + backward,
+about 3 forward passes), with k = K for the whole chain. :func:`benchmark` measures it.
 
 Equation numbers follow the paper source (Eq. 8 advantage, 9-10 objective, 11 ratio, 12 Gaussian fit).
 """
@@ -58,7 +63,7 @@ import optax
 from mdiff_jax.data.normalization import denormalize_state
 from mdiff_jax.data.scene import SCENE_KEYS
 from mdiff_jax.diffusion import dpm_solver, stochastic
-from mdiff_jax.diffusion.sde import VPSDE, expand_time
+from mdiff_jax.diffusion.sde import VPSDE
 from mdiff_jax.model import network
 from mdiff_jax.planner import normalized_inputs
 from mdiff_jax.rl import masking, rewards
@@ -143,27 +148,23 @@ def _masked_moments(values: Array, valid: Array) -> tuple[Array, Array]:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Rollouts
+# Rollouts (``diffusion.stochastic.sample`` with the planner's network)
 # ----------------------------------------------------------------------------------------------------------------
 
 
 class Rollout(NamedTuple):
-    """One group member's rollout for B scenes; K = num_steps + 1 (stacked on a leading G axis when vmapped).
+    """The group's rollouts for B scenes, with a leading [G] axis (K = num_steps + 1 sampler steps).
 
     Attributes:
-        x0: [B, P, 1 + F, 4] final sample, normalised.
-        x_t: [K, B, 1, 1 + F, 4] ego input of every step (per_step records only, else None).
-        x_s: [K, B, 1, 1 + F, 4] ego result of every step.
-        sigma: [K, B] sampler std of every step.
-        ego_trunk: ``TrunkOutput`` of the ego token at every step, features [K, B, 1, D], condition [K, B, D].
-        x_split: [B, P, 1 + F, 4] the state entering step ``split`` (when asked for).
+        x0: [G, B, P, 1 + F, 4] final samples, normalised.
+        traj: ``stochastic.StochasticTrajectory`` of the ego (per_step records only, else None): x_t, x_s, mu
+            [G, K, B, 1, 1 + F, 4], sigma and log_prob [G, K, B], aux = the ego token's ``TrunkOutput`` at every
+            step (features [G, K, B, 1, D], condition [G, K, B, D]).
+        x_split: [G', B, P, 1 + F, 4] the state entering sampler step ``split`` of the first G' members (when asked).
     """
 
     x0: Array
-    x_t: Any = None
-    x_s: Any = None
-    sigma: Any = None
-    ego_trunk: Any = None
+    traj: Any = None
     x_split: Any = None
 
 
@@ -175,50 +176,41 @@ class _Sampler(NamedTuple):
     current_states: Array  # [B, P, 4]
 
 
-def _make_rollout(config) -> Callable:
-    """``rollout(sampler, head, key, record=False, start=0, x_start=None, split=None) -> Rollout``.
+def _denoiser(config, sampler: _Sampler, head, record: bool):
+    """x0 predictor of ``head`` on the frozen trunk; with ``record`` it also returns the ego token's trunk output."""
 
-    The DDIM-eta sampler with a given head and replayable noise. The step is ``stochastic.reverse_step_mean_std``
-    + the current-state reset, as in ``stochastic.sample``; this loop differs in taking all its noise from one key
-    (x_T, then one z per step: common random numbers across heads), in optionally recording the ego token's trunk
-    output (``record``), and in running a sub-range of the K steps: ``split=r`` also returns the state entering
-    step r (``Rollout.x_split``), and ``start=r, x_start=that state`` replays steps r..K-1 only.
+    def denoise(x, t):
+        trunk_out = network.trunk_forward(sampler.params, config, sampler.cond, x, t)
+        x0_hat = network.apply_head(head, trunk_out)
+        if not record:
+            return x0_hat
+        return x0_hat, trunk_out.replace(features=trunk_out.features[:, :1])
+
+    return denoise
+
+
+def make_rollout(config) -> Callable:
+    """``rollout(sampler, head, key, record=False, x_start=None, start=0, stop=None) -> (x, traj)``.
+
+    One member's rollout for B scenes with :func:`mdiff_jax.diffusion.stochastic.sample` (``config.grpo.eta``,
+    ``config.diffusion`` steps and schedule). ``key`` gives x_T (``dpm_solver.initial_noise`` at the diffusion
+    temperature) and the sampler's per-step noise, so two heads given the same key see the same noise. ``record``
+    returns the ego's per-step record with its trunk output (else traj is None); ``x_start`` (the state entering
+    step ``start``) with ``start`` and ``stop`` runs a sub-range of the steps.
     """
-    d = config.diffusion
-    g = config.grpo
+    d, g = config.diffusion, config.grpo
     sde = VPSDE.from_config(d)
     num_steps, t_eps, temperature = int(d.num_steps), float(d.t_eps), float(d.temperature)
-    eta, future_len = float(g.eta), int(config.data.future_len)
+    eta, future_len, remat = float(g.eta), int(config.data.future_len), bool(g.remat)
 
-    def rollout(sampler: _Sampler, head, key: jax.Array, record: bool = False, start: int = 0, x_start=None,
-                split=None) -> Rollout:
-        t_steps, s_steps = stochastic.step_times(sde, num_steps, 1.0, t_eps)
-        cs = sampler.current_states
+    def rollout(sampler: _Sampler, head, key: jax.Array, record: bool = False, x_start=None, start: int = 0,
+                stop=None):
         key_x, key_z = jax.random.split(key)
-        x_T = dpm_solver.initial_noise(key_x, cs, future_len, temperature)
-        noise = jax.random.normal(key_z, (num_steps + 1,) + x_T.shape, x_T.dtype)
-
-        def step(x, inputs):
-            t, s, z = inputs
-            trunk_out = network.trunk_forward(sampler.params, config, sampler.cond, x, t)
-            x0_hat = network.apply_head(head, trunk_out).astype(x.dtype)
-            mu, sigma = stochastic.reverse_step_mean_std(x, x0_hat, t, s, eta, sde)
-            x_next = dpm_solver.apply_current_state(mu + expand_time(sigma, x) * z, cs)
-            if not record:
-                return x_next, None
-            ego = network.TrunkOutput(trunk_out.features[:, :1], trunk_out.condition)
-            return x_next, (x[:, :1], x_next[:, :1], sigma, ego)
-
-        if bool(g.remat) and not record:
-            step = jax.checkpoint(step)
-        inputs = (t_steps, s_steps, noise)
-        x = dpm_solver.apply_current_state(x_T, cs) if x_start is None else x_start
-        if split is None:
-            x0, rec = jax.lax.scan(step, x, jax.tree.map(lambda a: a[start:], inputs))
-            return Rollout(x0) if not record else Rollout(x0, *rec)
-        x_split, _ = jax.lax.scan(step, x, jax.tree.map(lambda a: a[start:split], inputs))
-        x0, _ = jax.lax.scan(step, x_split, jax.tree.map(lambda a: a[split:], inputs))
-        return Rollout(x0, x_split=x_split)
+        cs = sampler.current_states
+        x = dpm_solver.initial_noise(key_x, cs, future_len, temperature) if x_start is None else x_start
+        return stochastic.sample(_denoiser(config, sampler, head, record), key_z, x, cs, sde, num_steps, eta, 1.0,
+                                 t_eps, record=record, record_agents=1, has_aux=record, start=start, stop=stop,
+                                 remat=remat and not record)
 
     return rollout
 
@@ -274,11 +266,22 @@ def _prepare(params, config, batch: Mapping[str, Array]) -> _Sampler:
 
 
 def _sample_members(rollout, sampler: _Sampler, head, keys: jax.Array, record: bool = False, x_start=None,
-                    **kwargs) -> Rollout:
+                    **kwargs):
     """One rollout per key (and per ``x_start`` row), vmapped: the trunk sees len(keys) x B trajectories per step."""
     if x_start is None:
         return jax.vmap(lambda k: rollout(sampler, head, k, record, **kwargs))(keys)
     return jax.vmap(lambda k, x: rollout(sampler, head, k, record, x_start=x, **kwargs))(keys, x_start)
+
+
+def _mc_samples(rollout, sampler: _Sampler, head, keys: jax.Array, split, x_split=None) -> tuple[Array, Array]:
+    """(x0, x_split) of the Monte Carlo members ``keys``: the whole chain, or with ``split`` steps split.. only,
+    from ``x_split`` (computed here first when not given). Old and current policy both call this, so their samples
+    come from the same computation (same batch shapes) and agree bitwise when the heads do."""
+    if split is None:
+        return _sample_members(rollout, sampler, head, keys)[0], None
+    if x_split is None:
+        x_split = _sample_members(rollout, sampler, head, keys, stop=split)[0]
+    return _sample_members(rollout, sampler, head, keys, x_start=x_split, start=split)[0], x_split
 
 
 def _sample_old_group(rollout, sampler: _Sampler, head, keys: jax.Array, mc_samples: int, split) -> Rollout:
@@ -288,25 +291,25 @@ def _sample_old_group(rollout, sampler: _Sampler, head, keys: jax.Array, mc_samp
     the same keys (same batch shape), or float rounding that depends on the batch size breaks rho == 1 on-policy
     (observed: 1.5e-5 with one vmap over G on CPU). With ``split`` they also return the state entering that step.
     """
-    first = _sample_members(rollout, sampler, head, keys[:mc_samples], split=split)
+    first, x_split = _mc_samples(rollout, sampler, head, keys[:mc_samples], split)
     if mc_samples == keys.shape[0]:
-        return first
-    rest = _sample_members(rollout, sampler, head, keys[mc_samples:])
-    return Rollout(jnp.concatenate([first.x0, rest.x0]), x_split=first.x_split)
+        return Rollout(first, x_split=x_split)
+    rest = _sample_members(rollout, sampler, head, keys[mc_samples:])[0]
+    return Rollout(jnp.concatenate([first, rest]), x_split=x_split)
 
 
 def make_group_sampler(config) -> Callable:
     """``sample_group(params, head, batch, rng, record=False) -> Rollout`` with a leading [G] axis.
 
     Encode once, then G rollouts vmapped over the group: the sampling part of a step, on its own (the benchmark's
-    baseline). Not jitted: call it inside ``jax.jit`` with ``record`` static.
+    baseline, and evaluation's stochastic rewards). Not jitted: call it inside ``jax.jit`` with ``record`` static.
     """
-    rollout = _make_rollout(config)
+    rollout = make_rollout(config)
     group_size = int(config.grpo.group_size)
 
     def sample_group(params, head, batch, rng, record: bool = False) -> Rollout:
         keys = jax.random.split(rng, group_size)
-        return _sample_members(rollout, _prepare(params, config, batch), head, keys, record)
+        return Rollout(*_sample_members(rollout, _prepare(params, config, batch), head, keys, record))
 
     return sample_group
 
@@ -384,8 +387,10 @@ def _ratio_metrics(ratio: Array, clipped: Array, weight: Array) -> dict:
     w = jnp.broadcast_to(weight, ratio.shape)
     count = jnp.maximum(jnp.sum(w), 1.0)
     big = jnp.finfo(ratio.dtype).max
+    mean = jnp.sum(ratio * w) / count
     return {
-        "ratio_mean": jnp.sum(ratio * w) / count,
+        "ratio_mean": mean,
+        "ratio_std": jnp.sqrt(jnp.sum((ratio - mean) ** 2 * w) / count),
         "ratio_min": jnp.min(jnp.where(w > 0, ratio, big)),
         "ratio_max": jnp.max(jnp.where(w > 0, ratio, -big)),
         "clip_fraction": jnp.sum(clipped * w) / count,
@@ -411,56 +416,62 @@ def _trajectory_gaussian_loss(config, rollout, sampler, old: Rollout, keys, adv,
     logp_old = diag_gaussian_log_prob(tau_old, mu_old, sigma_old, reduction)
 
     def mc_fit(head):
-        if split is None:  # the whole chain from the S initial noises
-            tau = _sample_members(rollout, sampler, head, keys[:s]).x0
-        else:  # the last K - split steps from the old chains' states, same noise
-            tau = _sample_members(rollout, sampler, head, keys[:s], x_start=old.x_split, start=split).x0
+        tau = _mc_samples(rollout, sampler, head, keys[:s], split, old.x_split)[0]
         return gaussian_fit(coords(tau), floor)
 
-    if beta > 0:
-        mu_ref, sigma_ref = jax.lax.stop_gradient(mc_fit(ref_head))
+    # The reference fit (S forward rollouts, or their last k steps from the old chains' states) once per batch.
+    mu_ref, sigma_ref = jax.lax.stop_gradient(mc_fit(ref_head))
 
     def loss_fn(head):
         mu, sigma = mc_fit(head)
         ratio = likelihood_ratio(diag_gaussian_log_prob(tau_old, mu, sigma, reduction), logp_old)
         objective, clipped = clipped_surrogate(ratio, adv, eps)
-        loss = -jnp.mean(objective)
-        aux = dict(_ratio_metrics(ratio, clipped, jnp.ones(())),
+        policy_loss = -jnp.mean(objective)
+        kl_ref = jnp.mean(diag_gaussian_kl(mu, sigma, mu_ref, sigma_ref, reduction))
+        aux = dict(_ratio_metrics(ratio, clipped, jnp.ones(())), policy_loss=policy_loss, kl_ref=kl_ref,
                    kl_old=jnp.mean(diag_gaussian_kl(mu, sigma, mu_old, sigma_old, reduction)),
-                   sigma_mc_mean=jnp.mean(sigma), policy_loss=loss)
-        if beta > 0:
-            kl = jnp.mean(diag_gaussian_kl(mu, sigma, mu_ref, sigma_ref, reduction))
-            loss = loss + beta * kl
-            aux["kl"] = kl
-        return loss, aux
+                   sigma_mc_mean=jnp.mean(sigma))
+        return policy_loss + beta * kl_ref, aux
 
     return loss_fn
+
+
+def _step_sigma(config, traj) -> tuple[Array, Array]:
+    """(stochastic [G, K, B] bool, the density's sigma: the sampler's, floored at ``sigma_floor``, 0 elsewhere)."""
+    stochastic_step = traj.sigma > 0
+    return stochastic_step, jnp.where(stochastic_step, jnp.maximum(traj.sigma, float(config.grpo.sigma_floor)), 0.0)
+
+
+def per_step_means(config, traj, head) -> Array:
+    """Step mean mu of every (member, step) of a recorded rollout under ``head``, from the recorded ego trunk
+    features (``Rollout.traj``): [G, K, B, 1, 1 + F, 4]."""
+    sde, eta = VPSDE.from_config(config.diffusion), float(config.grpo.eta)
+
+    def one(x_t, trunk, t, s):
+        x0_hat = network.apply_head(head, trunk).astype(x_t.dtype)
+        return stochastic.reverse_step_mean_std(x_t, x0_hat, t, s, eta, sde)[0]
+
+    per_step = jax.vmap(one, in_axes=(0, 0, 0, 0))
+    return jax.vmap(per_step, in_axes=(0, 0, None, None))(traj.x_t, traj.aux, traj.t[0], traj.s[0])
+
+
+def per_step_log_probs(config, traj, head=None, mu=None) -> Array:
+    """log p(x_s | x_t) of every (member, step) of a recorded rollout: [G, K, B], over the ego future dims with the
+    floored sigma (0 on deterministic steps); under ``head``, or from its ``per_step_means`` ``mu``."""
+    mu = per_step_means(config, traj, head) if mu is None else mu
+    log_prob = functools.partial(stochastic.step_log_prob, reduction=str(config.grpo.log_prob_reduction))
+    return jax.vmap(jax.vmap(log_prob))(traj.x_s, mu, _step_sigma(config, traj)[1])
 
 
 def _per_step_loss(config, old: Rollout, adv, old_head, ref_head):
     """Loss of a head under the per-step Gaussian ratio of the stochastic sampler (family A)."""
     g = config.grpo
-    sde = VPSDE.from_config(config.diffusion)
-    eta, floor, reduction = float(g.eta), float(g.sigma_floor), str(g.log_prob_reduction)
-    beta, eps = float(g.kl_beta), float(g.clip_eps)
-    t_steps, s_steps = stochastic.step_times(sde, int(config.diffusion.num_steps), 1.0, float(config.diffusion.t_eps))
-    stochastic_step = old.sigma > 0  # [G, K, B]
-    sigma = jnp.where(stochastic_step, jnp.maximum(old.sigma, floor), 0.0)
-
-    def step_means(head):
-        """mu of every (member, step) for ``head`` on the recorded ego trunk features: [G, K, B, 1, 1 + F, 4]."""
-
-        def one(x_t, trunk, t, s):
-            x0_hat = network.apply_head(head, trunk).astype(x_t.dtype)
-            return stochastic.reverse_step_mean_std(x_t, x0_hat, t, s, eta, sde)[0]
-
-        per_step = jax.vmap(one, in_axes=(0, 0, 0, 0))
-        return jax.vmap(per_step, in_axes=(0, 0, None, None))(old.x_t, old.ego_trunk, t_steps, s_steps)
-
-    log_prob = jax.vmap(jax.vmap(functools.partial(stochastic.step_log_prob, reduction=reduction)))
-    mu_old = jax.lax.stop_gradient(step_means(old_head))
-    mu_ref = jax.lax.stop_gradient(step_means(ref_head))
-    logp_old = log_prob(old.x_s, mu_old, sigma)  # [G, K, B]
+    reduction, beta, eps = str(g.log_prob_reduction), float(g.kl_beta), float(g.clip_eps)
+    traj = old.traj
+    stochastic_step, sigma = _step_sigma(config, traj)
+    mu_old = jax.lax.stop_gradient(per_step_means(config, traj, old_head))
+    mu_ref = jax.lax.stop_gradient(per_step_means(config, traj, ref_head))
+    logp_old = per_step_log_probs(config, traj, mu=mu_old)  # [G, K, B]
     weight = stochastic_step.astype(jnp.float32)
     count = jnp.maximum(jnp.sum(weight), 1.0)
     safe_sigma = jnp.where(stochastic_step, sigma, 1.0)[..., None, None]
@@ -472,19 +483,57 @@ def _per_step_loss(config, old: Rollout, adv, old_head, ref_head):
         return jnp.sum(per_step * weight) / count
 
     def loss_fn(head):
-        mu = step_means(head)
-        ratio = likelihood_ratio(log_prob(old.x_s, mu, sigma), logp_old)
+        mu = per_step_means(config, traj, head)
+        ratio = likelihood_ratio(per_step_log_probs(config, traj, mu=mu), logp_old)
         objective, clipped = clipped_surrogate(ratio, adv[:, None, :], eps)
         policy_loss = -jnp.sum(objective * weight) / count
-        kl = kl_to(mu, mu_ref)
-        aux = dict(_ratio_metrics(ratio, clipped, weight), kl=kl, kl_old=kl_to(mu, mu_old), policy_loss=policy_loss)
-        return policy_loss + beta * kl, aux
+        kl_ref = kl_to(mu, mu_ref)
+        aux = dict(_ratio_metrics(ratio, clipped, weight), policy_loss=policy_loss, kl_ref=kl_ref,
+                   kl_old=kl_to(mu, mu_old))
+        return policy_loss + beta * kl_ref, aux
 
     return loss_fn
 
 
+def _make_update(config, strategy: str) -> Callable:
+    """``update((params, ema_params, opt_state), loss_fn) -> (carry, metrics)``: one optimiser step of the head on
+    ``loss_fn(head)`` and the EMA of the head after it."""
+    tx = make_grpo_optimizer(config, network.abstract_params(config), strategy)
+    train_mask = masking.head_mask(network.abstract_params(config), strategy)
+    ema_decay = float(config.grpo.ema_decay)
+
+    def update(carry, loss_fn):
+        params, ema_params, opt_state = carry
+        # The losses read only the head from their argument (the trunk runs from the sampler's parameters), so
+        # this is the head's gradient with zeros elsewhere: no backbone weight gradient is ever built.
+        (loss, aux), grads = jax.value_and_grad(lambda p: loss_fn(masking.get_head(p, strategy)), has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        params = masking.apply_updates(params, updates, train_mask)
+        ema_head = optax.incremental_update(masking.get_head(params, strategy),
+                                            masking.get_head(ema_params, strategy), 1.0 - ema_decay)
+        ema_params = masking.replace_head(ema_params, strategy, ema_head)
+        metrics = dict(aux, loss=loss, head_grad_norm=optax.tree.norm(masking.get_head(grads, strategy)),
+                       head_update_norm=optax.tree.norm(masking.get_head(updates, strategy)))
+        return (params, ema_params, opt_state), metrics
+
+    return update
+
+
+def _epoch_metrics(per_update: dict) -> dict:
+    """The step's view of its U updates' metrics ([U] each): every figure of the last update (after U - 1 updates
+    on the same groups: the furthest from pi_old), the mean clip fraction over the updates, and the first update's
+    largest |rho - 1| (0 up to rounding when pi_old was synchronised before the step)."""
+    out = {name: value[-1] for name, value in per_update.items()}
+    out["clip_fraction_mean"] = jnp.mean(per_update["clip_fraction"])
+    out["ratio_dev_first"] = jnp.maximum(per_update["ratio_max"][0] - 1.0, 1.0 - per_update["ratio_min"][0])
+    return out
+
+
 def make_grpo_step(config, strategy: str) -> Callable:
     """``step(state, batch, rng=None) -> (state, metrics)``, jitted (state donated), for head ``strategy``.
+
+    Samples the groups once with ``state['old_head']``, then takes ``grpo.updates_per_batch`` optimiser steps on
+    them (module docstring); the caller synchronises pi_old (:func:`sync_old_policy`).
 
     Args:
         config: base config with ``grpo`` (:func:`mdiff_jax.rl.config.with_grpo`); validated here, and the
@@ -494,67 +543,45 @@ def make_grpo_step(config, strategy: str) -> Callable:
     The batch is B raw scenes (``mdiff_jax.data.scene`` keys with a leading axis; ``neighbor_agents_future`` is
     needed by the rewards). ``rng`` defaults to ``fold_in(state['rng'], state['step'])``.
 
-    Metrics: ``reward_mean/std``, ``reward/<term>_mean/_std/_valid`` (valid entries only), ``adv_*``,
-    ``degenerate_fraction``, ``ratio_mean/min/max``, ``clip_fraction``, ``kl`` (to the reference; for
-    trajectory_gaussian only when kl_beta > 0), ``kl_old``, ``loss``, ``policy_loss``, ``head_grad_norm``,
-    ``head_update_norm``.
+    Metrics (scalars): of the sampled groups, ``reward_mean/std``, ``reward/<term>_mean/_std/_valid`` (valid
+    entries only), ``adv_mean/std/min/max/abs_mean``, ``degenerate_fraction``; of the last update (see
+    :func:`_epoch_metrics`), ``ratio_mean/std/min/max``, ``clip_fraction``, ``kl_old`` (to pi_old), ``kl_ref`` (to
+    the pre-GRPO head), ``loss``, ``policy_loss``, ``head_grad_norm``, ``head_update_norm`` (and ``sigma_mc_mean``
+    for the trajectory ratio); ``clip_fraction_mean`` over the updates; ``ratio_dev_first``.
     """
     g = config.grpo
     validate_grpo_config(g)
     network.strategy_index(config, strategy)
     reward_fn = rewards.make_reward_fn(g.rewards, strategy)
-    tx = make_grpo_optimizer(config, network.abstract_params(config), strategy)
-    train_mask = masking.head_mask(network.abstract_params(config), strategy)
-    rollout = _make_rollout(config)
+    rollout = make_rollout(config)
+    update = _make_update(config, strategy)
     per_step = str(g.ratio) == "per_step"
-    ema_decay = float(g.ema_decay)
+    num_updates = int(g.get("updates_per_batch", 1))  # configs written before the field: one update
 
     def step(state, batch, rng=None):
         if rng is None:
             rng = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"])
-        params = state["params"]
-        sampler = _prepare(params, config, batch)
+        sampler = _prepare(state["params"], config, batch)
         keys = jax.random.split(rng, int(g.group_size))
         if per_step:
-            old = _sample_members(rollout, sampler, state["old_head"], keys, True)
+            old = Rollout(*_sample_members(rollout, sampler, state["old_head"], keys, True))
         else:
             old = _sample_old_group(rollout, sampler, state["old_head"], keys, int(g.mc_samples),
                                     _resim_split(config))
-
-        plans = ego_plans(old.x0)  # [G, B, F, 4]
-        scenes = _reward_scenes(batch)
-        total, terms = jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(plans, scenes)
+        total, terms = jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(ego_plans(old.x0), _reward_scenes(batch))
         adv, degenerate = group_advantages(total, float(g.adv_eps), float(g.adv_clip), float(g.degenerate_std))
-
         if per_step:
             loss_fn = _per_step_loss(config, old, adv, state["old_head"], state["ref_head"])
         else:
             loss_fn = _trajectory_gaussian_loss(config, rollout, sampler, old, keys, adv, state["ref_head"])
-        # The losses read only the head from their argument (the trunk runs from the sampler's parameters), so
-        # this is the head's gradient with zeros elsewhere: no backbone weight gradient is ever built.
-        (loss, aux), grads = jax.value_and_grad(lambda p: loss_fn(masking.get_head(p, strategy)), has_aux=True)(params)
-        head_grads = masking.get_head(grads, strategy)
-        updates, opt_state = tx.update(grads, state["opt_state"], params)
-        new_params = masking.apply_updates(params, updates, train_mask)
-        new_head = masking.get_head(new_params, strategy)
-        ema_head = optax.incremental_update(new_head, masking.get_head(state["ema_params"], strategy),
-                                            1.0 - ema_decay)
-        new_state = dict(
-            state,
-            params=new_params,
-            ema_params=masking.replace_head(state["ema_params"], strategy, ema_head),
-            opt_state=opt_state,
-            step=state["step"] + 1,
-        )
+        carry = (state["params"], state["ema_params"], state["opt_state"])
+        (params, ema_params, opt_state), per_update = jax.lax.scan(
+            lambda c, _: update(c, loss_fn), carry, None, length=num_updates)
+        new_state = dict(state, params=params, ema_params=ema_params, opt_state=opt_state, step=state["step"] + 1)
         metrics = dict(
-            _reward_metrics(terms, total),
-            **aux,
-            loss=loss,
+            _reward_metrics(terms, total), **_epoch_metrics(per_update),
             adv_mean=jnp.mean(adv), adv_std=jnp.std(adv), adv_min=jnp.min(adv), adv_max=jnp.max(adv),
-            adv_abs_mean=jnp.mean(jnp.abs(adv)),
-            degenerate_fraction=jnp.mean(degenerate.astype(jnp.float32)),
-            head_grad_norm=optax.tree.norm(head_grads),
-            head_update_norm=optax.tree.norm(masking.get_head(updates, strategy)),
+            adv_abs_mean=jnp.mean(jnp.abs(adv)), degenerate_fraction=jnp.mean(degenerate.astype(jnp.float32)),
         )
         return new_state, metrics
 
@@ -564,11 +591,11 @@ def make_grpo_step(config, strategy: str) -> Callable:
 def benchmark(config, strategy: str, params, batch: Mapping[str, Array], repeats: int = 5) -> dict:
     """Wall times (ms) of one GRPO step and of its G sampling passes alone, after compilation.
 
-    ``grpo_step_ms``: :func:`make_grpo_step` on ``batch`` (B scenes). ``sampling_ms``: the G x B rollouts under one
-    head in one call (:func:`make_group_sampler`, encode included). ``sequential_sampling_ms``: G separate calls
-    of one B-scene rollout each (G planner-like passes). The three are timed in interleaved rounds (so a busy
-    machine slows all of them alike); each figure is the median over rounds, each ratio the median of the
-    per-round ratios.
+    ``grpo_step_ms``: :func:`make_grpo_step` on ``batch`` (B scenes: one sampling pass and
+    ``grpo.updates_per_batch`` updates). ``sampling_ms``: the G x B rollouts under one head in one call
+    (:func:`make_group_sampler`, encode included). ``sequential_sampling_ms``: G separate calls of one B-scene
+    rollout each (G planner-like passes). The three are timed in interleaved rounds (so a busy machine slows all of
+    them alike); each figure is the median over rounds, each ratio the median of the per-round ratios.
     """
 
     def timed(fn):
@@ -580,8 +607,8 @@ def benchmark(config, strategy: str, params, batch: Mapping[str, Array], repeats
     rng = jax.random.key(0)
     sample_group = make_group_sampler(config)
     sample = jax.jit(lambda p, h, b, r: sample_group(p, h, b, r).x0)
-    rollout = _make_rollout(config)
-    one = jax.jit(lambda p, h, b, r: rollout(_prepare(p, config, b), h, r).x0)
+    rollout = make_rollout(config)
+    one = jax.jit(lambda p, h, b, r: rollout(_prepare(p, config, b), h, r)[0])
     keys = jax.random.split(rng, int(config.grpo.group_size))
     step = make_grpo_step(config, strategy)
     box = {"state": init_grpo_state(config, params, strategy, rng)}

@@ -17,15 +17,20 @@ name                        unit    definition
 ``velocity``                m/s     mean over the F steps of the speed ``|p_k - p_{k-1}| / dt``, p_0 = current pose
 ``acceleration``            m/s^2   mean ``|(v_k - v_{k-1}) / dt|``, v_0 = ``|(vx, vy)|`` of ``ego_current_state``
 ``jerk``                    m/s^3   mean ``|(a_k - a_{k-1}) / dt|`` over the plan's own accelerations (F - 1 values)
-``lateral_acceleration``    m/s^2   mean ``|v_k * yaw_rate_k|``, yaw rate from the plan's heading differences
+``lateral_acceleration`` *  m/s^2   mean ``|v_k * yaw_rate_k|``, yaw rate from the plan's heading differences
 ``following_distance``      m       mean over steps of the bumper-to-bumper gap to the lead, capped at
                                     ``max_following_distance`` (D); invalid (fill D) when no step has a lead
-``collision``               0 / 1   1 if the ego box overlaps a neighbour or static-object box at any step
-``off_road``                0..1    fraction of steps with an ego box corner outside every lane (within the map
+``collision`` *             0 / 1   1 if the ego box overlaps a neighbour or static-object box at any step
+``off_road`` *              0..1    fraction of steps with an ego box corner outside every lane (within the map
                                     crop's coverage; see *Drivable corridor*)
-``speeding``                m/s     mean ``max(v_k - limit_k, 0)``; limit of the nearest lane with a known limit;
+``speeding`` *              m/s     mean ``max(v_k - limit_k, 0)``; limit of the nearest lane with a known limit;
                                     invalid (fill 0) when no lane has one
 ==========================  ======  ==============================================================================
+
+Marked *: not named by the paper, which lists "average velocity, average acceleration, average jerk, and average
+following distance" and says safety constraints are preserved without giving their form: lateral acceleration and
+the penalty form of the safety costs (collision, off-road, speeding as negative reward terms) are this port's. The
+``paper`` design (:func:`strategy_weights`) uses the four named terms only.
 
 Geometry (:class:`RewardSettings`): the ego box is 2.297 m x 5.176 m, its centre 1.461 m ahead of the rear axle
 along the plan's heading. Neighbours: pose at step k from ``neighbor_agents_future[:, k]`` (x, y, heading; all-zero
@@ -72,7 +77,11 @@ off-road plan costs -5 (each 10 % of off-road steps 0.5), and speeding costs 2 p
   jerk -0.05, acceleration -0.1, lateral_acceleration -0.1, velocity +0.1; then aggressive sets velocity +1,
   conservative adds following_distance +0.2, comfortable sets jerk -0.5.
 
-``base`` gets the general part in both designs (it is not fine-tuned by default). The paper gives no values; these
+* ``paper`` (the paper's form): the ``explicit`` weights of the four named terms, no other term (no safety
+  penalty, no lateral acceleration): aggressive velocity +1, acceleration +0.2, following_distance -0.05;
+  conservative velocity -1, acceleration -0.3, following_distance +0.1; comfortable acceleration -1, jerk -0.2.
+
+``base`` gets the general part in every design (it is not fine-tuned by default). The paper gives no values; these
 are this port's choices.
 """
 
@@ -91,6 +100,8 @@ EGO_WIDTH = 2.297
 EGO_LENGTH = 5.176
 EGO_REAR_AXLE_TO_CENTER = 1.461
 _TINY = 1e-12
+# Weight tables of ``config.grpo.rewards`` (``mdiff_jax.rl.config.reward_config``).
+DESIGNS = ("explicit", "implicit", "paper")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -431,14 +442,14 @@ def weighted_reward(plan: Array, scene: Mapping[str, Array], weights: Mapping[st
 
 
 def strategy_weights(rewards_config, strategy: str) -> dict[str, float]:
-    """The validated weights of ``strategy`` under ``rewards_config.design`` ('explicit' | 'implicit').
+    """The validated weights of ``strategy`` under ``rewards_config.design`` (one of :data:`DESIGNS`).
 
     Raises:
         ValueError: unknown design, a strategy without weights, or unknown term names.
     """
     design = str(rewards_config.design)
-    if design not in ("explicit", "implicit"):
-        raise ValueError(f"rewards.design must be 'explicit' or 'implicit', got {design!r}")
+    if design not in DESIGNS or design not in rewards_config:
+        raise ValueError(f"rewards.design must be one of {DESIGNS} (with its weight table), got {design!r}")
     table = rewards_config[design]
     if strategy not in table:
         raise ValueError(f"no {design} reward weights for strategy {strategy!r}; configured: {sorted(table)}")

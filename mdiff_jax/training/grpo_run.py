@@ -2,9 +2,10 @@
 
 ``run_grpo(config, init_workdir, workdir)`` loads a K-head run (``experiments.transfer_heads`` output, or any run
 directory), and trains the heads named by ``config.strategy`` one after another into ONE workdir: each with
-:func:`mdiff_jax.rl.grpo.make_grpo_step` on batches of the training scenes, the old policy synchronised after every
-policy epoch (``grpo.steps_per_epoch`` steps; 0 = one pass over the training scenes) and the head's EMA updated after
-every step (by the step). The final checkpoint holds every trained head; every other leaf is the init's, bitwise.
+:func:`mdiff_jax.rl.grpo.make_grpo_step` on batches of the training scenes (a step samples its groups once with
+pi_old and takes ``grpo.updates_per_batch`` updates on them, the head's EMA after each), pi_old synchronised after
+every ``grpo.steps_per_epoch`` steps (0 = one pass over the training scenes). The final checkpoint holds every
+trained head; every other leaf is the init's, bitwise.
 
 Config (``experiments/configs/grpo_tiny.py``): ``strategy`` (a head, comma-separated heads, or ``all`` = every head
 but ``base``), ``seed``, ``init_from`` (``ema_params`` | ``params``: the tree of the init checkpoint GRPO starts
@@ -20,8 +21,9 @@ generated into ``<workdir>/data`` (the same scenes: same count, seed and layout)
 
 Workdir (the run-directory layout of :mod:`mdiff_jax.training.run_dir`, so ``load_params`` and
 ``experiments.evaluate --workdir`` read it): ``config.json`` (the init's model / data / diffusion + the GRPO
-blocks), ``init.json``, ``checkpoints/<global step>/state``, ``metrics.jsonl`` (one line per log step, with
-``strategy`` and ``strategy_step``), ``results/<strategy>.json`` (written when a strategy is done) and
+blocks), ``init.json``, ``checkpoints/<global step>/state``, ``metrics.jsonl`` (one line per log step: ``strategy``,
+``strategy_step``, every metric of the step: reward terms, ratio statistics, clip fraction, ``kl_old``, ``kl_ref``),
+``results/<strategy>.json`` (written when a strategy is done) and
 ``summary.json`` (all strategies). The checkpointed state is the pre-training layout (``params``, ``ema_params``,
 ``opt_state``, ``step``, ``rng``, ``data_position``) plus ``old_head``, ``ref_head`` and ``grpo`` (the strategy in
 progress, its step and PRNG key); ``opt_state`` holds one head optimizer state per strategy of the run, so the
@@ -51,6 +53,7 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -161,8 +164,6 @@ def _validate(config) -> None:
     for key in ("batch_size", "num_steps", "log_every", "checkpoint_every"):
         if int(t[key]) < 1:
             raise ValueError(f"train.{key} must be >= 1, got {t[key]}")
-    if int(config.grpo.get("steps_per_epoch", 0)) < 0:
-        raise ValueError(f"grpo.steps_per_epoch must be >= 0, got {config.grpo.steps_per_epoch}")
     if int(config.eval.num_scenes) < 1:
         raise ValueError(f"eval.num_scenes must be >= 1, got {config.eval.num_scenes}")
     if "selection" in config:
@@ -307,7 +308,7 @@ def _result_path(workdir: Path, strategy: str) -> Path:
     return workdir / RESULTS_DIR / f"{strategy}.json"
 
 
-def _finished(workdir: Path, strategies, saved: dict | None, num_steps: int) -> dict:
+def _finished(workdir: Path, strategies, saved: dict | None, num_steps: int, selecting: bool) -> dict:
     """{strategy: result} of the strategies whose results exist and whose training ``saved`` covers.
 
     A result of fewer than ``num_steps`` steps is not finished when it is the checkpoint's strategy: its training is
@@ -315,7 +316,8 @@ def _finished(workdir: Path, strategies, saved: dict | None, num_steps: int) -> 
 
     Raises:
         ValueError: a strategy trained before the checkpoint's one has fewer than ``num_steps`` steps (its optimizer,
-            old head and PRNG key are gone, so only the checkpoint's strategy can be extended).
+            old head and PRNG key are gone, so only the checkpoint's strategy can be extended), or the checkpoint's
+            strategy finished with its EMA head selected (``selecting``) and ``num_steps`` asks for more.
     """
     done = {}
     index = -1 if saved is None else int(saved["grpo"]["strategy"])
@@ -326,6 +328,9 @@ def _finished(workdir: Path, strategies, saved: dict | None, num_steps: int) -> 
         except (OSError, json.JSONDecodeError):
             continue
         steps = int(result.get("steps", 0))
+        if selecting and i == index and step < num_steps:
+            raise ValueError(f"{workdir}: strategy {name!r} finished at {step} steps with its EMA head selected; "
+                             f"train.num_steps={num_steps} cannot extend it: use a new --workdir")
         if i < index and steps < num_steps:
             raise ValueError(f"{workdir}: strategy {name!r} finished at {steps} steps, before "
                              f"{strategies[index]!r}; train.num_steps={num_steps} can extend only the last strategy "
@@ -341,82 +346,114 @@ def policy_epoch_steps(config, num_train_scenes: int) -> int:
     return steps if steps > 0 else max(1, steps_per_epoch(num_train_scenes, int(config.train.batch_size)))
 
 
-def _evaluate(config, init_params, params, strategy: str, eval_set, metrics_log: MetricsLog) -> dict:
-    e = config.eval
-    kwargs = dict(num=int(e.num_scenes), batch_size=int(e.batch_size), seed=int(e.seed),
-                  sde_samples=int(e.sde_samples))
-    stats = evaluate_head(config, {"before": init_params, "after": params}, strategy, eval_set, **kwargs)
+# An extended run (``run_grpo`` again with a larger ``train.num_steps``) reuses the step it traced before.
+_grpo_step = by_config("train", "eval", "strategy")(grpo.make_grpo_step)
+
+
+class _Run(NamedTuple):  # what every strategy of a run shares
+    config: ml_collections.ConfigDict
+    workdir: Path
+    init_params: dict
+    train_set: SceneDataset
+    validation: SceneDataset | None
+    eval_set: SceneDataset
+    epoch_steps: int
+    checkpointer: ckpt.Checkpointer
+    metrics_log: MetricsLog
+    progress: Progress
+
+
+def _evaluate(run: _Run, params, strategy: str) -> dict:
+    """The strategy's result: before / after figures on the held-out scenes (``eval/head_eval.py``)."""
+    e = run.config.eval
+    stats = evaluate_head(run.config, {"before": run.init_params, "after": params}, strategy, run.eval_set,
+                          num=int(e.num_scenes), batch_size=int(e.batch_size), seed=int(e.seed),
+                          sde_samples=int(e.sde_samples))
     before, after = stats["before"], stats["after"]
-    logged = [r for r in metrics_log.read() if r.get("strategy") == strategy]
-    result = {
-        "strategy": strategy,
-        "reward_before": before["reward"],
-        "reward_after": after["reward"],
-        "before": before,
-        "after": after,
-        "eval_num_scenes": before["num_scenes"],
-        "train_reward_first": logged[0]["reward_mean"] if logged else None,
-        "train_reward_last": logged[-1]["reward_mean"] if logged else None,
-    }
+    logged = [r for r in run.metrics_log.read() if r.get("strategy") == strategy]
+    result = {"strategy": strategy, "reward_before": before["reward"], "reward_after": after["reward"],
+              "before": before, "after": after, "eval_num_scenes": before["num_scenes"],
+              "train_reward_first": logged[0]["reward_mean"] if logged else None,
+              "train_reward_last": logged[-1]["reward_mean"] if logged else None}
     if "reward_sde" in before:
         result["reward_sde_before"], result["reward_sde_after"] = before["reward_sde"], after["reward_sde"]
     return result
 
 
-# An extended run (``run_grpo`` again with a larger ``train.num_steps``) reuses the step it traced before.
-_grpo_step = by_config("train", "eval", "strategy")(grpo.make_grpo_step)
-
-
-def _train_strategy(config, strategy: str, index: int, core: dict, saved: dict, global_step: int,
-                    position: DataPosition, train_set, validation, checkpointer, metrics_log: MetricsLog,
-                    progress: Progress, epoch_steps: int):
+def _train_strategy(run: _Run, strategy: str, index: int, core: dict, saved: dict, global_step: int,
+                    position: DataPosition):
     """Runs ``strategy`` from ``core['step']`` to ``train.num_steps``; returns (core, saved, global step).
 
-    With a ``selection`` block, ``validation`` holds its scenes and ``saved['selection']`` the candidate so far."""
-    t = config.train
+    With a ``selection`` block, ``run.validation`` holds its scenes and ``saved['selection']`` the candidate so far."""
+    config, t = run.config, run.config.train
     batch_size, num_steps = int(t.batch_size), int(t.num_steps)
-    step_fn = _grpo_step(config, strategy)
-    start = int(core["step"])
+    step_fn, start = _grpo_step(config, strategy), int(core["step"])
     if start >= num_steps:
         return core, saved, global_step
     every = int(config.selection.every) if "selection" in config else 0
     if every and start == 0:
         fresh = _fresh_selection(config, masking.get_head(core["ema_params"], strategy))
-        saved = dict(saved, selection=_score_candidate(config, fresh, core, strategy, validation, 0))
+        saved = dict(saved, selection=_score_candidate(config, fresh, core, strategy, run.validation, 0))
     t_window, examples_window = time.perf_counter(), 0
-    with BatchIterator(train_set, batch_size, seed=int(config.seed), start=position, prefetch=config.data.prefetch,
-                       num_workers=config.data.num_workers) as batches:
+    with BatchIterator(run.train_set, batch_size, seed=int(config.seed), start=position,
+                       prefetch=config.data.prefetch, num_workers=config.data.num_workers) as batches:
         for k in range(start, num_steps):
             batch, position = next(batches)
             core, metrics = step_fn(core, batch)
             done, global_step = k + 1, global_step + 1
-            synced = done % epoch_steps == 0
+            synced = done % run.epoch_steps == 0
             if synced:
                 core = grpo.sync_old_policy(core, strategy)
             examples_window += batch_size
-            if done % int(t.log_every) == 0 or done == num_steps:
+            if done % int(t.log_every) == 0 or done == num_steps:  # every figure of grpo.make_grpo_step
                 metrics = {name: float(v) for name, v in jax.device_get(metrics).items()}
                 now = time.perf_counter()
                 metrics["examples_per_sec"] = examples_window / max(now - t_window, 1e-9)
                 t_window, examples_window = now, 0
-                metrics_log.write({"step": global_step, "strategy": strategy, "strategy_step": done,
-                                   "policy_epoch": done // epoch_steps, "old_policy_synced": synced, **metrics})
-                logging.info("%s %s", strategy, progress.line(
-                    global_step, reward=metrics["reward_mean"], adv_abs=metrics["adv_abs_mean"],
-                    clip=metrics["clip_fraction"], kl_old=metrics["kl_old"],
-                    degenerate=metrics["degenerate_fraction"]))
+                run.metrics_log.write({"step": global_step, "strategy": strategy, "strategy_step": done,
+                                       "policy_epoch": done // run.epoch_steps, "old_policy_synced": synced, **metrics})
+                logging.info("%s %s", strategy, run.progress.line(
+                    global_step, reward=metrics["reward_mean"], clip=metrics["clip_fraction"],
+                    kl_old=metrics["kl_old"], kl_ref=metrics["kl_ref"], degenerate=metrics["degenerate_fraction"]))
             if every and done % every == 0:  # num_steps is a multiple of every (validated)
                 saved = dict(saved, selection=_score_candidate(config, saved["selection"], core, strategy,
-                                                               validation, done))
+                                                               run.validation, done))
                 if done == num_steps:  # the strategy's result is the selected EMA head
                     core = dict(core, ema_params=masking.replace_head(
                         core["ema_params"], strategy, _copy_to_device(saved["selection"]["head"])))
-                    logging.info("%s: the EMA head of step %d is selected", strategy,
-                                 int(saved["selection"]["step"]))
+                    logging.info("%s: the EMA head of step %d is selected", strategy, int(saved["selection"]["step"]))
             if done % int(t.checkpoint_every) == 0 or done == num_steps:
                 saved = _to_checkpoint(saved, core, index, strategy, global_step, position)
-                checkpointer.save(global_step, saved)
+                run.checkpointer.save(global_step, saved)
     return core, saved, global_step
+
+
+def _run_strategy(run: _Run, strategy: str, index: int, saved: dict, global_step: int) -> tuple[dict, dict, int]:
+    """Trains (or finishes) one strategy and evaluates it; returns (its result, the checkpoint tree, global step)."""
+    t_strategy, current = time.perf_counter(), int(saved["grpo"]["strategy"])
+    core = None  # trained before the checkpoint's strategy, results lost: its head in ``saved`` is final
+    if index == current:
+        core = _core_state(saved, strategy)
+        position = DataPosition(int(saved["data_position"]["epoch"]), int(saved["data_position"]["index"]))
+    elif index > current:
+        core, position = _new_core_state(run.config, saved, strategy), DataPosition()
+    if core is not None:
+        core, saved, global_step = _train_strategy(run, strategy, index, core, saved, global_step, position)
+        if int(saved["grpo"]["strategy"]) != index:  # nothing left to train: record that the strategy is done
+            saved = _to_checkpoint(saved, core, index, strategy, global_step, position)
+            run.checkpointer.save(global_step, saved)
+    run.checkpointer.wait()
+    result = _evaluate(run, saved["ema_params"], strategy)
+    ours = int(saved["grpo"]["strategy"]) == index
+    result["steps"] = int(saved["grpo"]["step"]) if ours else int(run.config.train.num_steps)
+    if "selection" in run.config and ours:
+        result.update(selection_record(run.config, saved["selection"]))
+    result["wall_s"] = time.perf_counter() - t_strategy
+    (run.workdir / RESULTS_DIR).mkdir(exist_ok=True)
+    write_json_atomic(_result_path(run.workdir, strategy), result)
+    logging.info("%s: reward %.4g -> %.4g on %d held-out scenes", strategy, result["reward_before"],
+                 result["reward_after"], result["eval_num_scenes"])
+    return json.loads(_result_path(run.workdir, strategy).read_text()), saved, global_step
 
 
 def run_grpo(config, init_workdir, workdir) -> dict:
@@ -440,7 +477,6 @@ def run_grpo(config, init_workdir, workdir) -> dict:
     train_set, validation = run_data.train, None
     if "selection" in config:
         train_set, validation = split_validation(run_data.train, int(config.selection.validation_scenes))
-    epoch_steps = policy_epoch_steps(config, len(train_set))
 
     t = config.train
     checkpointer = ckpt.Checkpointer(workdir, int(t.keep_checkpoints), bool(t.async_checkpoints))
@@ -449,70 +485,32 @@ def run_grpo(config, init_workdir, workdir) -> dict:
     restored = checkpointer.restore(saved) if checkpointer.latest_step() is not None else None
     if checkpointer.latest_step() is not None and restored is None:
         raise RuntimeError(f"{checkpointer.directory}: no checkpoint could be restored")
+    saved, start_step = restored if restored is not None else (saved, 0)
+    metrics_log.truncate_after(start_step)  # lines logged after the checkpoint (or before the first one)
     if restored is not None:
-        saved, start_step = restored
-        metrics_log.truncate_after(start_step)
         logging.info("resumed from %s at step %d", checkpointer.directory / str(start_step), start_step)
-    else:
-        start_step = 0
-        metrics_log.truncate_after(0)  # lines of a run killed before its first checkpoint
+    results = _finished(workdir, strategies, saved if restored else None, int(t.num_steps), "selection" in config)
     current = int(saved["grpo"]["strategy"])
-    if "selection" in config and restored is not None and 0 <= current < len(strategies):
-        name = strategies[current]
-        if _result_path(workdir, name).exists() and int(saved["grpo"]["step"]) < int(t.num_steps):
-            raise ValueError(f"{workdir}: strategy {name!r} finished at {int(saved['grpo']['step'])} steps with its "
-                             f"EMA head selected; train.num_steps={int(t.num_steps)} cannot extend it: use a new "
-                             "--workdir")
-    results = _finished(workdir, strategies, restored[0] if restored else None, int(t.num_steps))
     remaining = sum(int(t.num_steps) - (int(saved["grpo"]["step"]) if i == current else 0)
                     for i, s in enumerate(strategies) if s not in results)
-    progress = Progress(start_step + max(remaining, 0), start_step, int(t.batch_size))
+    run = _Run(config, workdir, init_params, train_set, validation, run_data.eval,
+               policy_epoch_steps(config, len(train_set)), checkpointer, metrics_log,
+               Progress(start_step + max(remaining, 0), start_step, int(t.batch_size)))
 
-    t_start = time.perf_counter()
-    global_step = start_step
+    t_start, global_step = time.perf_counter(), start_step
     for index, strategy in enumerate(strategies):
         if strategy in results:
             logging.info("%s: finished in an earlier run, not rerun", strategy)
             continue
-        t_strategy = time.perf_counter()
-        if index == current:
-            core = _core_state(saved, strategy)
-            position = DataPosition(int(saved["data_position"]["epoch"]), int(saved["data_position"]["index"]))
-        elif index > current:
-            core, position = _new_core_state(config, saved, strategy), DataPosition()
-        else:  # trained before the checkpoint's strategy, results lost: its head in ``saved`` is final
-            core = None
-        if core is not None:
-            core, saved, global_step = _train_strategy(config, strategy, index, core, saved, global_step, position,
-                                                       train_set, validation, checkpointer, metrics_log, progress,
-                                                       epoch_steps)
-            if int(saved["grpo"]["strategy"]) != index:  # nothing left to train: record that the strategy is done
-                saved = _to_checkpoint(saved, core, index, strategy, global_step, position)
-                checkpointer.save(global_step, saved)
-        checkpointer.wait()
-        result = _evaluate(config, init_params, saved["ema_params"], strategy, run_data.eval, metrics_log)
-        result["steps"] = int(saved["grpo"]["step"]) if int(saved["grpo"]["strategy"]) == index else int(t.num_steps)
-        if "selection" in config and int(saved["grpo"]["strategy"]) == index:
-            result.update(selection_record(config, saved["selection"]))
-        result["wall_s"] = time.perf_counter() - t_strategy
-        (workdir / RESULTS_DIR).mkdir(exist_ok=True)
-        write_json_atomic(_result_path(workdir, strategy), result)
-        results[strategy] = json.loads(_result_path(workdir, strategy).read_text())
-        logging.info("%s: reward %.4g -> %.4g on %d held-out scenes", strategy, result["reward_before"],
-                     result["reward_after"], result["eval_num_scenes"])
+        results[strategy], saved, global_step = _run_strategy(run, strategy, index, saved, global_step)
     checkpointer.close()
 
     summary = {
-        "strategy": config.strategy,
-        "strategies": {s: results[s] for s in strategies},
-        "init": config.init,
-        "init_step": int(init_step),
-        "init_from": config.init_from,
-        "steps": int(saved["step"]),
-        "policy_epoch_steps": epoch_steps,
-        "wall_s": time.perf_counter() - t_start,
+        "strategy": config.strategy, "strategies": {s: results[s] for s in strategies}, "init": config.init,
+        "init_step": int(init_step), "init_from": config.init_from, "steps": int(saved["step"]),
+        "policy_epoch_steps": run.epoch_steps, "updates_per_batch": int(config.grpo.get("updates_per_batch", 1)),
         "params_sha256": ckpt.tree_sha256(saved["ema_params"], saved["params"]),
-        "resumed_from_step": start_step if restored is not None else None,
+        "wall_s": time.perf_counter() - t_start, "resumed_from_step": start_step if restored is not None else None,
     }
     if len(strategies) == 1:  # a one-head run also has that head's figures at the top level
         summary.update({k: v for k, v in results[strategies[0]].items() if k != "strategy"})
