@@ -126,12 +126,17 @@ def guided_denoise(denoise_fn: Callable[[Array, Array], Array], scene: Mapping[s
     t_min = float(diffusion_config.get("guidance_t_min", GUIDANCE_T_MIN))
     t_max = float(diffusion_config.get("guidance_t_max", GUIDANCE_T_MAX))
 
+    def correction(x0: Array, t: Array) -> Array:
+        grad = jax.grad(lambda x: jnp.sum(total_energy(x, scene, names, plans_per_scene)))(jax.lax.stop_gradient(x0))
+        alpha, sigma = sde.alpha_sigma(t)
+        step = expand_time(jnp.broadcast_to(scale * sigma**2 / alpha, x0.shape[:1]), x0)
+        return (step * grad).at[:, :, 0].set(0.0)
+
     def guided(x_t: Array, t: Array) -> Array:
         x0 = denoise_fn(x_t, t)
-        grad = jax.grad(lambda x: jnp.sum(total_energy(x, scene, names, plans_per_scene)))(jax.lax.stop_gradient(x0))
-        grad = grad.at[:, :, 0].set(0.0)
-        alpha, sigma = sde.alpha_sigma(t)
-        step = jnp.where((t > t_min) & (t < t_max), scale * sigma**2 / alpha, 0.0)
-        return x0 - expand_time(jnp.broadcast_to(step, x0.shape[:1]), x0) * grad
+        # The solver calls with one time for the whole batch: outside the window the energies are not evaluated.
+        now = jnp.max(t)
+        inside = (now > t_min) & (now < t_max)
+        return x0 - jax.lax.cond(inside, correction, lambda x, _: jnp.zeros_like(x), x0, t)
 
     return guided
