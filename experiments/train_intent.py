@@ -1,51 +1,59 @@
-"""Trains the embedding intent backend's clause classifier (what `intent.parse` trains on first use).
+"""Trains the default intent head and writes it into the package (``mdiff_jax/intent/data/intent_head.npz``).
 
-    python -m experiments.train_intent [--data=mdiff_jax/intent/data/intent_train.jsonl]
-        [--output=FILE.npz] [--l2=1e-4] [--steps=1500]
+    python -m experiments.train_intent [--output=FILE.npz] [--size=6000] [--seed=0]
+        [--data=mdiff_jax/intent/data/intent_train.jsonl,mdiff_jax/intent/data/intent_dev.jsonl]
+        [--hidden=256] [--epochs=100] [--l2=1e-5] [--dropout=0.1] [--learning_rate=2e-3]
 
-Embeds the training file with all-MiniLM-L6-v2 (about ten seconds on two CPU cores), fits the softmax regression,
-writes it with the training file's SHA-256 (by default into the artefact cache that ``intent.parse`` reads,
-``embedding.classifier_path``), and prints one JSON line: the number of examples, the label counts, and the fit's
-accuracy on its own training utterances (whole utterances, without the rules).
+Generates the seeded training set (:mod:`mdiff_jax.intent.generate`), splits 15 % of it off by text hash for
+validation (after dropping generated sentences that a held-out file contains), adds the hand-written labelled
+files of ``--data``, embeds everything with all-MiniLM-L6-v2 (a few
+minutes on two CPU cores), trains the MLP head, fits its temperature on the validation split, writes the head, and
+prints one JSON line: example counts, temperature, and train / validation accuracy and expected calibration error.
+Held-out files are read only to drop such sentences.
 """
 
 from __future__ import annotations
 
-import collections
+import dataclasses
 import json
+import time
 
 from absl import app, flags
-import numpy as np
 
-from mdiff_jax.intent import dataset, embedding, minilm
+from mdiff_jax.intent import dataset, embedding, generate, head, minilm, training
 
-_DATA = flags.DEFINE_string("data", str(dataset.TRAIN_PATH), "JSON-lines training file.")
-_OUTPUT = flags.DEFINE_string("output", None, "where to write the classifier (.npz); default: the cache entry of --data")
-_L2 = flags.DEFINE_float("l2", embedding.TrainingConfig.l2, "L2 penalty on the weights.")
-_STEPS = flags.DEFINE_integer("steps", embedding.TrainingConfig.steps, "Full-batch Adam steps.")
-_LEARNING_RATE = flags.DEFINE_float("learning_rate", embedding.TrainingConfig.learning_rate, "Adam step size.")
+_OUTPUT = flags.DEFINE_string("output", str(embedding.HEAD_PATH), "Where to write the head (.npz).")
+_SIZE = flags.DEFINE_integer("size", 6000, "Generated examples drawn (before duplicates are dropped).")
+_SEED = flags.DEFINE_integer("seed", 0, "Generator and training seed.")
+_DATA = flags.DEFINE_list("data", [str(dataset.TRAIN_PATH), str(dataset.DEV_PATH)],
+                          "Hand-written labelled files added to the generated set (empty: generated only).")
+_HIDDEN = flags.DEFINE_integer("hidden", head.HeadConfig.hidden, "Hidden width.")
+_EPOCHS = flags.DEFINE_integer("epochs", head.HeadConfig.epochs, "Training epochs.")
+_L2 = flags.DEFINE_float("l2", head.HeadConfig.l2, "L2 penalty on the weights.")
+_DROPOUT = flags.DEFINE_float("dropout", head.HeadConfig.dropout, "Dropout on the hidden layer.")
+_LEARNING_RATE = flags.DEFINE_float("learning_rate", head.HeadConfig.learning_rate, "Peak Adam step size.")
 
 
 def main(argv: list[str]) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
-    examples = dataset.load_labelled(_DATA.value)
-    labels = [example.intent_label for example in examples]
-    embeddings = minilm.default_encoder().encode([example.text for example in examples])
-    config = embedding.TrainingConfig(l2=_L2.value, steps=_STEPS.value, learning_rate=_LEARNING_RATE.value)
-    classifier = embedding.train_classifier(
-        embeddings, labels, config, training_digest=embedding.file_digest(_DATA.value)
-    )
-    output = _OUTPUT.value or str(embedding.classifier_path(_DATA.value))
-    embedding.save_classifier(classifier, output)
-    predicted = np.asarray(classifier.labels)[classifier.probabilities(embeddings).argmax(axis=1)]
-    summary = {
-        "output": output,
-        "n": len(examples),
-        "label_counts": dict(collections.Counter(labels)),
-        "train_accuracy_without_rules": float(np.mean(predicted == np.asarray(labels))),
-        "config": {"l2": config.l2, "steps": config.steps, "learning_rate": config.learning_rate},
-    }
+    start = time.time()
+    generated = generate.generate(_SEED.value, _SIZE.value)
+    clean = training.decontaminate(generated)
+    generated_train, generated_validation = training.split_generated(clean)
+    train_triples = training.from_generated(generated_train)
+    for path in _DATA.value:
+        train_triples = train_triples + training.from_labelled(dataset.load_labelled(path), _SEED.value)
+    config = head.HeadConfig(hidden=_HIDDEN.value, epochs=_EPOCHS.value, l2=_L2.value, dropout=_DROPOUT.value,
+                             learning_rate=_LEARNING_RATE.value, seed=_SEED.value)
+    trained, report = training.train(train_triples, training.from_generated(generated_validation),
+                                     minilm.default_encoder().encode, config)
+    trained.save(_OUTPUT.value)
+    summary = {"output": _OUTPUT.value, "generated_dropped_as_heldout": len(generated) - len(clean),
+               "generated_train": len(generated_train),
+               "generated_validation": len(generated_validation), "train_triples": len(train_triples),
+               "data": list(_DATA.value), "config": dataclasses.asdict(config),
+               **report, "seconds": round(time.time() - start, 1)}
     print(json.dumps(summary))
 
 

@@ -1,15 +1,17 @@
 """User-intent module: maps what the user says to one of the planner's strategy heads.
 
     >>> from mdiff_jax import intent
-    >>> decision = intent.parse("It's icy and I'm late")
+    >>> decision = intent.parse("I'm in a hurry but the roads are icy")
     >>> decision.strategy, decision.strategy_id()
     ('conservative', 2)
 
 Backends (``backend=``):
 
-* ``"embedding"`` (default, offline): all-MiniLM-L6-v2 in Flax + a softmax-regression clause classifier blended with
-  the cue lexicon, under the negation/contrast/safety rules of :mod:`mdiff_jax.intent.rules`.
-* ``"keyword"``: the cue lexicon alone under the same rules (transparent baseline).
+* ``"embedding"`` (default, offline): all-MiniLM-L6-v2 in Flax + a trained MLP head (shipped weights,
+  ``data/intent_head.npz``) that reads each turn with the strategy in force and returns calibrated probabilities;
+  below a confidence threshold the strategy in force is kept (``Decision.low_confidence``). See
+  :mod:`mdiff_jax.intent.embedding`.
+* ``"keyword"``: a hand-written cue lexicon under the general rules of :mod:`mdiff_jax.intent.rules` (baseline).
 * ``"llm"``: any OpenAI-compatible chat-completions endpoint, prompted with ``prompt_v1.txt``; falls back to the
   embedding backend (with a logged warning) on any failure. Configured by ``MDIFF_LLM_BASE_URL``,
   ``MDIFF_LLM_MODEL`` and ``MDIFF_LLM_API_KEY``, or pass an :class:`~mdiff_jax.intent.llm.LLMBackend`.
@@ -56,7 +58,7 @@ class IntentBackend(Protocol):
 
 
 class _OfflineBackend:
-    """Adapts a reader of single utterances (embedding, keyword) to :class:`IntentBackend`."""
+    """Adapts a reader of single utterances (the keyword baseline) to :class:`IntentBackend`."""
 
     def __init__(self, reader):
         self.reader = reader
@@ -67,8 +69,9 @@ class _OfflineBackend:
 
 
 def offline_backend(reader) -> IntentBackend:
-    """Wraps an object with ``name`` and ``read(utterance) -> rules.UtteranceReading`` (e.g. a configured
-    :class:`~mdiff_jax.intent.embedding.EmbeddingBackend`) as a backend for :func:`parse`."""
+    """Wraps an object with ``name`` and ``read(utterance) -> rules.UtteranceReading`` (e.g.
+    :class:`~mdiff_jax.intent.keyword.KeywordBackend`) as a backend for :func:`parse`, under the conversation rule
+    of :mod:`mdiff_jax.intent.rules`."""
     return _OfflineBackend(reader)
 
 
@@ -91,7 +94,7 @@ def get_backend(name: str) -> IntentBackend:
     if name == "embedding":
         from mdiff_jax.intent import embedding  # pylint: disable=import-outside-toplevel
 
-        return offline_backend(embedding.default_backend())
+        return embedding.default_backend()
     if name == "keyword":
         from mdiff_jax.intent import keyword  # pylint: disable=import-outside-toplevel
 
@@ -114,13 +117,15 @@ def parse(
     Args:
         utterance: the user's current words.
         history: the user's earlier turns in this conversation, oldest first. A turn with no new preference
-            ("thanks", "ok", a destination) keeps the previous decision; "back to normal" returns to base.
+            ("thanks", "ok", a destination) keeps the previous decision, and so does a turn the backend is unsure
+            about (``decision.low_confidence``); "back to normal" returns to base.
         backend: a name from :data:`BACKENDS` or a backend object.
         strategies: the planner's head names in head order (``config.model.strategies``); must include "base".
             ``decision.strategy_id(strategies)`` is the head index.
 
     Returns:
-        The decision: strategy name, confidence in [0, 1] and a rationale.
+        The decision: strategy name, confidence in [0, 1], a rationale and whether low confidence kept the
+        previous strategy.
 
     Raises:
         TypeError: for a non-string utterance or history turn, a string passed as history, or a backend that is

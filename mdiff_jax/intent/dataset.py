@@ -1,9 +1,10 @@
 """Labelled utterance files: JSON lines ``{"text": ..., "strategy": ...}``.
 
-Optional fields: ``"history"``, a list of earlier user turns (oldest first) for multi-turn examples; and
-``"no_preference": true`` for utterances that state no preference at all (greetings, thanks, bare destinations).
-Their strategy is still "base", but in a conversation they keep the previous decision, so the classifier learns
-them as the separate label "none".
+Optional fields: ``"history"``, a list of earlier user turns (oldest first) for multi-turn examples;
+``"no_preference": true`` for utterances that state no preference at all (greetings, thanks, bare destinations):
+their strategy is still "base", but in a conversation they keep the previous decision; and ``"category"``, a
+free-form tag (held-out v2: direct, negation, contrast, hedging, implicit, correction, non_english) reported
+per category by ``experiments.eval_intent``.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from mdiff_jax.intent.decision import KNOWN_STRATEGIES, NO_PREFERENCE
 DATA_DIR = pathlib.Path(__file__).resolve().parent / "data"
 TRAIN_PATH = DATA_DIR / "intent_train.jsonl"
 HELDOUT_PATH = DATA_DIR / "intent_heldout.jsonl"
+# Written by hand before the learned head was first trained and never tuned on (see data/README.md).
+HELDOUT_V2_PATH = DATA_DIR / "heldout_v2.jsonl"
 # Used during development for error analysis and model selection (never trained on); see data/README.md.
 DEV_PATH = DATA_DIR / "intent_dev.jsonl"
 # A second blind set, written before the round-5 fixes and evaluated once after them; never trained on.
@@ -39,6 +42,7 @@ class LabelledUtterance:
         no_preference: the utterance states no preference at all (implies strategy "base").
         line: 1-based line number in its file.
         history: earlier user turns, oldest first.
+        category: the line's optional "category" tag ("" when absent).
     """
 
     text: str
@@ -46,6 +50,7 @@ class LabelledUtterance:
     no_preference: bool
     line: int
     history: tuple[str, ...] = ()
+    category: str = ""
 
     @property
     def intent_label(self) -> str:
@@ -100,5 +105,10 @@ def load_labelled(
             history = row.get("history", [])
             if not isinstance(history, list) or not all(isinstance(turn, str) and turn.strip() for turn in history):
                 raise DatasetError(f"{where}: 'history' must be a list of non-empty strings")
-            examples.append(LabelledUtterance(row["text"], row["strategy"], no_preference, line_number, tuple(history)))
+            category = row.get("category", "")
+            if not isinstance(category, str):
+                raise DatasetError(f"{where}: 'category' must be a string")
+            examples.append(
+                LabelledUtterance(row["text"], row["strategy"], no_preference, line_number, tuple(history), category)
+            )
     return examples

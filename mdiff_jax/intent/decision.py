@@ -27,11 +27,14 @@ class Decision:
         strategy: a name from the strategies tuple passed to ``parse``.
         confidence: the backend's probability for that strategy, in [0, 1].
         rationale: a human-readable account of the cues and rules behind the choice.
+        low_confidence: the backend's best strategy was below its confidence threshold, so the strategy in force
+            before this turn was kept (the rationale says so); ``confidence`` is still that of ``strategy``.
     """
 
     strategy: str
     confidence: float
     rationale: str
+    low_confidence: bool = False
 
     def __post_init__(self):
         if not isinstance(self.strategy, str) or not self.strategy:

@@ -5,10 +5,11 @@ ambiguous ones 0.2). Some cues flip with polarity and are read first: driving *f
 "tailgate") means aggressive, but forbidding or complaining about it ("don't speed", "way too fast") means
 conservative; driving *slowly* ("crawl", "hang back", "hesitate") means conservative, but forbidding or complaining
 about it ("don't crawl", "stop hesitating", "too slowly") means aggressive; accepting lateness ("I'd rather be
-late") puts safety first. Negated needs ("no rush") are handled by :mod:`mdiff_jax.intent.rules` before a clause
-reaches the lexicon.
+late") puts safety first. Clauses are combined by the general rules of :mod:`mdiff_jax.intent.rules` (the last
+part that states a preference wins, safety before time pressure, no preference keeps the strategy in force).
 
-The same lexicon also feeds the embedding backend as a prior (see :mod:`mdiff_jax.intent.embedding`).
+This is the evaluation's transparent baseline; the default backend (:mod:`mdiff_jax.intent.embedding`) uses no
+lexicon.
 """
 
 from __future__ import annotations
@@ -468,7 +469,7 @@ def describe_cues(text: str) -> str:
 
 
 class KeywordBackend:
-    """Lexicon clause scorer under the shared rules."""
+    """Lexicon clause scorer under the general rules."""
 
     name = "keyword"
 

@@ -9,7 +9,7 @@ the first simulation step at or after its time until the next one. Before the fi
 
     >>> utterances = [parse_say("t=0:Take me to the station"), parse_say("t=3:I'm late!")]
     >>> decisions = decide(utterances, backend="keyword")
-    >>> [d.strategy for d in decisions]
+    >>> [d.decision.strategy for d in decisions]
     ['base', 'aggressive']
     >>> schedule(decisions, num_steps=50, dt=0.1)[[0, 29, 30, 49]].tolist()
     [0, 0, 1, 1]
