@@ -179,3 +179,34 @@ def test_restart_after_a_kill_before_the_first_checkpoint(tmp_path, micro_data, 
     assert steps == [1, 2, 3, 4, 5, 6]
     assert (json.loads((run / "summary.json").read_text())["params_sha256"]
             == json.loads((straight / "summary.json").read_text())["params_sha256"])
+
+
+def test_resume_from_a_checkpoint_without_the_data_seed(tmp_path):
+    # Checkpoints of older runs and of run_dir.write_params_run hold no data seed: they resume with the config's,
+    # the seed those runs drew their order from; a saved seed is continued even if the config's differs.
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    from mdiff_jax.training import checkpoint as ckpt
+    from mdiff_jax.training.optim import make_optimizer
+    from mdiff_jax.training.pretrain import _start_state, data_mesh, init_state, to_host
+
+    config = _micro_config()
+    config.seed = 5
+    tx, _ = make_optimizer(config.train, steps_per_epoch=5)
+    state = to_host(init_state(config, tx, jax.random.key(1)))
+    state["data_position"] = {"epoch": np.int32(2), "index": np.int32(8)}  # no seed
+    state["step"] = np.int32(7)
+    saver = ckpt.Checkpointer(tmp_path / "old", async_save=False)
+    saver.save(7, state)
+    replicated = NamedSharding(data_mesh(), PartitionSpec())
+    restored, step = _start_state(config, tx, saver, replicated)
+    assert step == 7 and int(restored["step"]) == 7
+    assert {k: int(v) for k, v in restored["data_position"].items()} == {"epoch": 2, "index": 8, "seed": 5}
+    assert ckpt.tree_sha256(restored["params"]) == ckpt.tree_sha256(state["params"])
+
+    saver = ckpt.Checkpointer(tmp_path / "new", async_save=False)
+    saver.save(9, to_host(dict(restored, step=np.int32(9))))
+    config.seed = 6
+    again, step = _start_state(config, tx, saver, replicated)
+    assert step == 9 and int(again["data_position"]["seed"]) == 5

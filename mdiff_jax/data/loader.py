@@ -178,13 +178,23 @@ class BatchIterator:
       num_epochs: stop after this many epochs (None: never).
       to_device: applied to each batch in the background thread (default ``jax.device_put``, so batches arrive as
         jax arrays; pass a sharded put for data parallelism, or None to keep numpy).
+      rows: ``(lo, hi)``: read only rows ``lo:hi`` of each global batch of ``batch_size`` (one process's share
+        when several processes train together); the position still advances by the whole
+        global batch, so every process stands at the same :class:`DataPosition`. None: the whole batch.
+
+    With ``rows`` a strict part of the batch, a bad file (``skip_bad``) cannot be replaced by a following file
+    (the other processes' rows would shift without their knowing); its row repeats the first good scene of this
+    process's rows instead (logged), and rows that are all bad raise.
     """
 
     def __init__(self, dataset: SceneDataset, batch_size: int, seed: int = 0, start: DataPosition = DataPosition(),
                  shuffle: bool = True, prefetch: int = 4, num_workers: int = 2, num_epochs: int | None = None,
-                 to_device: Callable | None = jax.device_put):
+                 to_device: Callable | None = jax.device_put, rows: tuple[int, int] | None = None):
         if batch_size > len(dataset):
             raise ValueError(f"batch_size {batch_size} exceeds the {len(dataset)} scenes of the dataset")
+        if rows is not None and not 0 <= rows[0] < rows[1] <= batch_size:
+            raise ValueError(f"rows {rows} are not a part of a batch of {batch_size}")
+        self.rows = None if rows is None or tuple(rows) == (0, batch_size) else (int(rows[0]), int(rows[1]))
         self.dataset, self.batch_size, self.seed, self.shuffle = dataset, batch_size, seed, shuffle
         self.num_epochs = num_epochs
         self._to_device = to_device or (lambda batch: batch)
@@ -196,6 +206,9 @@ class BatchIterator:
         self._thread.start()
 
     def _batches(self) -> Iterator[tuple[dict, DataPosition]]:
+        if self.rows is not None:
+            yield from self._row_batches()
+            return
         epoch, index = self._position.epoch, self._position.index
         while self.num_epochs is None or epoch < self.num_epochs:
             order = self.dataset.epoch_order(self.seed, epoch, self.shuffle)
@@ -216,6 +229,27 @@ class BatchIterator:
             if yielded == 0 and started_at == 0:
                 raise SceneFileError(self.dataset.files[0].parent,
                                      f"fewer readable scene files than one batch of {self.batch_size}")
+            epoch, index = epoch + 1, 0
+
+    def _row_batches(self) -> Iterator[tuple[dict, DataPosition]]:
+        """Rows ``lo:hi`` of each global batch; the epoch's batches are whole ``batch_size`` slices of its order."""
+        lo, hi = self.rows
+        epoch, index = self._position.epoch, self._position.index
+        while self.num_epochs is None or epoch < self.num_epochs:
+            order = self.dataset.epoch_order(self.seed, epoch, self.shuffle)
+            while index + self.batch_size <= len(order):
+                take = order[index + lo:index + hi]
+                scenes = list(self._pool.map(self.dataset.read, take))
+                good = [s for s in scenes if s is not None]
+                if not good:
+                    raise SceneFileError(self.dataset.files[take[0]].parent,
+                                         f"all {len(take)} scene files of rows {lo}:{hi} of a batch are bad")
+                if len(good) < len(scenes):
+                    logging.warning("epoch %d, position %d: %d bad scene files of rows %d:%d repeat another scene",
+                                    epoch, index, len(scenes) - len(good), lo, hi)
+                    scenes = [s if s is not None else good[0] for s in scenes]
+                index += self.batch_size
+                yield stack_scenes(scenes, tuple(scenes[0].keys())), DataPosition(epoch, index)
             epoch, index = epoch + 1, 0
 
     def _produce(self) -> None:

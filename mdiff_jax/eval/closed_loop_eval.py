@@ -3,7 +3,9 @@
 Each planner drives every scenario (:func:`mdiff_jax.sim.rollout.make_rollout`: log-replay or IDM agents) and each
 episode is scored with the nuPlan metrics (:mod:`mdiff_jax.sim.metrics`). :func:`evaluate_closed_loop` returns
 one row per head plus the ``log_replay`` and ``constant_velocity`` baselines; :func:`markdown_table` renders it.
-Used by ``experiments.evaluate --mode=closed_loop`` and ``experiments.reproduce``.
+Each batch of scenarios is sharded over the local devices (:func:`scenario_sharding`): the episodes are
+independent, so every device rolls out its share. Used by ``experiments.evaluate --mode=closed_loop`` and
+``experiments.reproduce``.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from mdiff_jax.config_cache import by_config
 from mdiff_jax.eval import failures
@@ -91,12 +94,23 @@ def _keep_worst(worst: list, ep, scores, start: int, count: int, keep: int) -> l
     return worst
 
 
+def scenario_sharding(batch: int, devices=None) -> NamedSharding | None:
+    """A batch of ``batch`` scenarios split over ``devices`` (default: the local devices) on its leading axis, or
+    None where one device runs it whole: a single device, or a batch that does not divide evenly (padding it would
+    change the shapes, and with them the planner's noise)."""
+    devices = list(jax.local_devices() if devices is None else devices)
+    if len(devices) == 1 or batch % len(devices):
+        return None
+    return NamedSharding(Mesh(np.array(devices), ("data",)), PartitionSpec("data"))
+
+
 def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive=False, num_steps=rollout.NUM_STEPS,
-                     plan_interval=1, batch=16, seed=0, rollout_fn=None, keep_worst: int = 0):
+                     plan_interval=1, batch=16, seed=0, rollout_fn=None, keep_worst: int = 0, devices=None):
     """Rolls ``planner`` out on every scenario (in batches, the last one padded) and scores it.
 
     ``rollout_fn``: the planner's jitted rollout for these settings (``rollout.make_rollout``), to score several
-    heads with one compilation (the strategy id is traced); built here when None.
+    heads with one compilation (the strategy id is traced); built here when None. ``devices``: what each batch is
+    sharded over (:func:`scenario_sharding`; default every local device).
 
     Returns:
       (summary over scenarios, per-scenario metric arrays), and with ``keep_worst`` > 0 a third item: the episodes of
@@ -111,7 +125,10 @@ def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive
         chunk = scenarios[start:start + batch]
         n = len(chunk)
         chunk = chunk + [chunk[-1]] * (batch - n) if len(scenarios) > batch else chunk
-        ep = fn(scenario.stack(chunk), schedule, jax.random.key(seed + start))
+        stacked = scenario.stack(chunk)
+        sharding = scenario_sharding(len(chunk), devices)
+        ep = fn(stacked if sharding is None else jax.device_put(stacked, sharding), schedule,
+                jax.random.key(seed + start))
         res = jax.device_get(metrics.score_batch(ep))
         per.append({k: np.asarray(v)[:n] for k, v in res.items()})
         if keep_worst:
@@ -130,7 +147,7 @@ def log_replay_at_name(fraction: float) -> str:
 def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, num_steps: int | None = None,
                          plan_interval: int = 1, batch: int = 16, seed: int = 0, baselines: bool = True,
                          strategies=None, paths=(), log=None, log_replay_fractions=(), tags=None,
-                         worst: dict | None = None) -> dict:
+                         worst: dict | None = None, devices=None) -> dict:
     """Table 2 on ``scenarios``: the score and its components for each head and (``baselines``) the baselines.
 
     Args:
@@ -146,6 +163,7 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
         (:func:`mdiff_jax.sim.rollout.log_replay_at`), each planning every step as the baselines do.
       tags: each scenario's kinds (:func:`mdiff_jax.eval.failures.scenario_tags`): adds the ``breakdown``.
       worst: a dict to receive each planner's three lowest-scoring episodes (``evaluate_planner``'s third item).
+      devices: the devices each batch of scenarios is sharded over (default: every local device).
 
     Returns:
       ``{"num_scenarios", "agents", "plan_interval", "num_steps", "scenarios", "strategies": {head: row},
@@ -158,13 +176,18 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
     from mdiff_jax.model import network
 
     num_steps = resolve_num_steps(scenarios, num_steps)
-    common = dict(data_config=config.data, reactive=reactive, num_steps=num_steps, batch=batch, seed=seed)
+    common = dict(data_config=config.data, reactive=reactive, num_steps=num_steps, batch=batch, seed=seed,
+                  devices=devices)
     keep = lambda s: {k: s[k] for k in COLUMNS}  # noqa: E731
     result = {"num_scenarios": len(scenarios), "agents": "reactive" if reactive else "nonreactive",
               "plan_interval": plan_interval, "num_steps": num_steps, "scenarios": [Path(p).stem for p in paths],
               "strategies": {}, "per_scenario_score": {}}
     names = network.strategy_names(config) if strategies is None else tuple(strategies)
     runs = []
+    local = list(jax.local_devices() if devices is None else devices)
+    if names and len(local) > 1:
+        # Parameters committed to one device (a trainer's) cannot meet scenarios sharded over several.
+        params = jax.device_put(params, NamedSharding(Mesh(np.array(local), ("data",)), PartitionSpec()))
     if names:
         model = rollout.model_planner(params, config)
         model_fn = functools.partial(model_rollout(config, current=int(scenarios[0]["current_index"]),

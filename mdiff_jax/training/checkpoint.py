@@ -47,8 +47,26 @@ class Checkpointer:
         steps = self.all_steps()
         return steps[-1] if steps else None
 
+    def saved_tree(self, step: int) -> dict:
+        """The structure of checkpoint ``step``'s state (nested dicts, leaves orbax's array metadata), read
+        without restoring it; empty if it cannot be read (:meth:`restore` then says why)."""
+        checkpointer = ocp.StandardCheckpointer()
+        try:
+            metadata = checkpointer.metadata(self.directory / str(step) / STATE_ITEM)
+            tree = getattr(metadata, "item_metadata", metadata)
+            return dict(tree) if tree is not None else {}
+        except Exception as e:  # orbax/tensorstore raise many types for a damaged checkpoint
+            logging.warning("no metadata for checkpoint %s (%s)", self.directory / str(step), type(e).__name__)
+            return {}
+        finally:
+            checkpointer.close()
+
     def save(self, step: int, state: Any) -> None:
-        """Saves ``state`` as checkpoint ``step`` (overwriting nothing: a step already saved is left as it is)."""
+        """Saves ``state`` as checkpoint ``step`` (overwriting nothing: a step already saved is left as it is).
+
+        With several processes every process calls this with the same (replicated) state: orbax writes the
+        files from process 0 and commits the step once all processes have arrived.
+        """
         if step in self._manager.all_steps():
             return
         self._manager.save(step, args=ocp.args.Composite(**{STATE_ITEM: ocp.args.StandardSave(state)}), force=True)

@@ -5,8 +5,12 @@ jitted function of (state, batch) that donates the old state. Randomness for ste
 the data order is a function of (seed, epoch), so a run interrupted at any point and resumed from its last
 checkpoint computes bit for bit what an uninterrupted run computes.
 
-Data parallelism: the batch is sharded over a 1-D mesh of all local devices (axis ``data``) and the state is
-replicated; XLA inserts the gradient all-reduce. On one CPU the mesh has one device and the same code runs.
+Data parallelism: the batch is sharded over a 1-D mesh of all devices (axis ``data``) and the state is
+replicated; XLA inserts the gradient all-reduce. On one CPU the mesh has one device and the same code runs. With
+several processes (:mod:`mdiff_jax.training.distributed`) the mesh spans every process's devices: each process
+reads only its rows of each global batch (the same data order, cut by rows), every process takes part in each
+checkpoint save (orbax coordinates them), and process 0 alone writes ``config.json``, ``metrics.jsonl`` and
+``summary.json``.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, steps_per_epoch
 from mdiff_jax.diffusion.loss import check_time_sampling
 from mdiff_jax.training import checkpoint as ckpt
-from mdiff_jax.training import objective, run_dir
+from mdiff_jax.training import distributed, objective, run_dir
 from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
 from mdiff_jax.training.optim import ema_update, make_optimizer
 from mdiff_jax.xla_options import training_compiler_options
@@ -36,8 +40,42 @@ CONFIG_FILE = "config.json"
 
 
 def data_mesh() -> Mesh:
-    """A 1-D mesh over every local device, axis ``data``."""
-    return Mesh(np.array(jax.local_devices()), ("data",))
+    """A 1-D mesh over every device, axis ``data``.
+
+    With several processes the devices are ordered by process, so each process's devices hold one contiguous
+    block of rows of a batch (:func:`local_rows`).
+    """
+    if jax.process_count() == 1:
+        return Mesh(np.array(jax.local_devices()), ("data",))
+    return Mesh(np.array(sorted(jax.devices(), key=lambda d: (d.process_index, d.id))), ("data",))
+
+
+def local_rows(sharding: NamedSharding, global_batch: int) -> tuple[int, int]:
+    """``(lo, hi)``: the rows of a global batch that this process's devices hold under ``sharding``."""
+    spans = sorted({index[0].indices(global_batch)[:2]
+                    for index in sharding.addressable_devices_indices_map((global_batch,)).values()})
+    if any(a[1] != b[0] for a, b in zip(spans, spans[1:])):
+        raise ValueError(f"this process's devices hold rows {spans} of a batch: not one contiguous block")
+    return spans[0][0], spans[-1][1]
+
+
+def batch_putter(sharding: NamedSharding, global_batch: int):
+    """``put(local_batch) -> global batch``: one process places the whole batch; with several processes each
+    contributes its rows (:func:`local_rows`) to one global array."""
+    if jax.process_count() == 1:
+        return lambda batch: jax.device_put(batch, sharding)
+
+    def put(batch):
+        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(
+            sharding, x, (global_batch, *x.shape[1:])), batch)
+
+    return put
+
+
+def put_replicated(tree, sharding: NamedSharding):
+    """``tree`` on every device of ``sharding``. With several processes from host copies: a single-device array of
+    this process cannot be placed on other processes' devices, and the values are the same everywhere."""
+    return jax.device_put(tree if jax.process_count() == 1 else to_host(tree), sharding)
 
 
 def init_state(config, tx: optax.GradientTransformation, rng: jax.Array) -> dict:
@@ -52,7 +90,9 @@ def init_state(config, tx: optax.GradientTransformation, rng: jax.Array) -> dict
         "opt_state": tx.init(params),
         "step": jnp.zeros((), jnp.int32),
         "rng": jax.random.key_data(train_rng),
-        "data_position": {"epoch": jnp.zeros((), jnp.int32), "index": jnp.zeros((), jnp.int32)},
+        # Where the data iterator stands and the seed of its epoch permutations (what a resumed run continues).
+        "data_position": {"epoch": jnp.zeros((), jnp.int32), "index": jnp.zeros((), jnp.int32),
+                          "seed": jnp.int32(config.seed)},
     }
 
 
@@ -154,16 +194,15 @@ def to_host(tree):
 
 
 def train_and_evaluate(config, workdir) -> dict:
-    """Pre-trains one head, resuming from ``<workdir>/checkpoints`` if present; returns ``summary.json``'s dict."""
+    """Pre-trains one head, resuming from ``<workdir>/checkpoints`` if present; returns ``summary.json``'s dict
+    (on processes other than 0: the step count and parameter hash, which every process must agree on)."""
     check_time_sampling(config.train.time_sampling)  # here, not at the first trace: before the workdir is touched
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     checkpointer = ckpt.Checkpointer(workdir, config.train.keep_checkpoints, config.train.async_checkpoints)
     resuming = checkpointer.latest_step() is not None
     _check_workdir(config, workdir)
-    (workdir / CONFIG_FILE).write_text(config.to_json(indent=2) + "\n")
-
-    run_data = prepare_data(config, workdir)
+    run_data = _prepare_shared(config, workdir)
     mesh = data_mesh()
     global_batch = config.train.batch_size
     if global_batch % mesh.size:
@@ -173,42 +212,103 @@ def train_and_evaluate(config, workdir) -> dict:
         raise ValueError(f"train.batch_size={global_batch} exceeds the {len(run_data.train)} training scenes")
     tx, schedule = make_optimizer(config.train, per_epoch)
     replicated = NamedSharding(mesh, PartitionSpec())
-    batch_sharding = NamedSharding(mesh, PartitionSpec("data"))
 
-    state = jax.device_put(init_state(config, tx, jax.random.key(config.seed)), replicated)
-    metrics_log = MetricsLog(workdir)
-    if resuming:
-        restored = checkpointer.restore(jax.tree.map(np.asarray, state))
-        if restored is None:
-            raise RuntimeError(f"{checkpointer.directory}: no checkpoint could be restored")
-        state, step = restored
-        state = jax.device_put(state, replicated)
-        metrics_log.truncate_after(step)
-        logging.info("resumed from %s at step %d", checkpointer.directory / str(step), step)
-    else:
-        metrics_log.truncate_after(0)  # lines of a run killed before its first checkpoint
+    state, restored_step = _start_state(config, tx, checkpointer, replicated)
+    metrics_log = MetricsLog(workdir) if distributed.is_primary() else None
+    if metrics_log is not None:
+        # Lines of the interrupted run past its last checkpoint (all of them if it was killed before one).
+        metrics_log.truncate_after(restored_step or 0)
+    start_step = int(state["step"])
+    # Training seconds before this process (the interrupted runs'), so the log's train_s counts the whole run.
+    trained_before = float(_last_logged(metrics_log, "train_s", 0.0)) if resuming and metrics_log is not None else 0.0
+
+    t_start = time.perf_counter()
+    state, last_metrics = _train_loop(config, state, run_data.train, mesh, checkpointer, metrics_log,
+                                      make_train_step(config, tx, schedule), trained_before)
+    checkpointer.wait()
+    wall = time.perf_counter() - t_start
+    if not distributed.is_primary():
+        checkpointer.close()
+        distributed.barrier("pretrain:summary")  # process 0 evaluates and writes the summary meanwhile
+        return {"process_index": jax.process_index(), "steps": int(state["step"]),
+                "params_sha256": ckpt.tree_sha256(state["ema_params"], state["params"])}
+    summary = _summary(config, state, run_data, metrics_log, last_metrics, wall=wall, start_step=start_step,
+                       resumed=resuming, num_devices=mesh.size)
+    write_json_atomic(workdir / "summary.json", summary)
+    checkpointer.close()
+    distributed.barrier("pretrain:summary")
+    return summary
+
+
+def _prepare_shared(config, workdir: Path) -> RunData:
+    """Writes ``config.json`` and the scene sets (process 0) and returns the scene sets (every process).
+
+    Every process has checked the workdir before process 0 writes to it, and the others read the scenes only
+    after process 0 has generated them.
+    """
+    distributed.barrier("pretrain:checked")
+    if distributed.is_primary():
+        (workdir / CONFIG_FILE).write_text(config.to_json(indent=2) + "\n")
+        run_data = prepare_data(config, workdir)
+    distributed.barrier("pretrain:data")
+    return run_data if distributed.is_primary() else prepare_data(config, workdir)
+
+
+def _start_state(config, tx, checkpointer: ckpt.Checkpointer, replicated: NamedSharding) -> tuple[dict, int | None]:
+    """The state to train from, on every device: the latest checkpoint's or a fresh one; and the restored step
+    (None for a fresh state)."""
+    state = put_replicated(init_state(config, tx, jax.random.key(config.seed)), replicated)
+    latest = checkpointer.latest_step()
+    if latest is None:
+        return state, None
+    target = jax.tree.map(np.asarray, state)
+    # Checkpoints written before the data seed was part of the state (or by run_dir.write_params_run) lack it:
+    # restore without it and continue with the config's seed, which is what those runs drew their order from.
+    # An unreadable latest checkpoint says nothing: the ones before it are taken to be of this format.
+    saved = checkpointer.saved_tree(latest)
+    has_seed = "seed" in saved.get("data_position", {}) if saved else True
+    if not has_seed:
+        target["data_position"] = {k: v for k, v in target["data_position"].items() if k != "seed"}
+    restored = checkpointer.restore(target)
+    if restored is None:
+        raise RuntimeError(f"{checkpointer.directory}: no checkpoint could be restored")
+    state, step = restored
+    if not has_seed:
+        state["data_position"]["seed"] = np.int32(config.seed)
+    elif int(state["data_position"]["seed"]) != config.seed:
+        logging.warning("the checkpoint's data order was drawn with seed %d, not config.seed=%d: continuing it",
+                        int(state["data_position"]["seed"]), config.seed)
+    logging.info("resumed from %s at step %d", checkpointer.directory / str(step), step)
+    return put_replicated(state, replicated), step
+
+
+def _train_loop(config, state: dict, train: SceneDataset, mesh: Mesh, checkpointer: ckpt.Checkpointer,
+                metrics_log: MetricsLog | None, train_step, trained_before: float) -> tuple[dict, dict]:
+    """Steps from ``state["step"]`` to ``config.train.num_steps``, logging and checkpointing on the way; returns
+    the final state and the last logged metrics (empty if none was logged)."""
+    replicated = NamedSharding(mesh, PartitionSpec())
+    batch_sharding = NamedSharding(mesh, PartitionSpec("data"))
+    global_batch, num_steps = config.train.batch_size, config.train.num_steps
     start_step = int(state["step"])
     position = DataPosition(int(state["data_position"]["epoch"]), int(state["data_position"]["index"]))
-    # Training seconds before this process (the interrupted runs'), so the log's train_s counts the whole run.
-    trained_before = float(_last_logged(metrics_log, "train_s", 0.0)) if resuming else 0.0
-
-    train_step = make_train_step(config, tx, schedule)
-    num_steps = config.train.num_steps
     progress = Progress(num_steps, start_step, global_batch)
     t_start, t_window, examples_window = time.perf_counter(), time.perf_counter(), 0
     last_metrics: dict[str, float] = {}
-    with BatchIterator(run_data.train, global_batch, seed=config.seed, start=position,
+    with BatchIterator(train, global_batch, seed=int(state["data_position"]["seed"]), start=position,
                        prefetch=config.data.prefetch, num_workers=config.data.num_workers,
-                       to_device=lambda b: jax.device_put(b, batch_sharding)) as batches:
+                       to_device=batch_putter(batch_sharding, global_batch),
+                       rows=local_rows(batch_sharding, global_batch)) as batches:
         for step in range(start_step, num_steps):
             batch, position = next(batches)
+            if step == start_step and jax.process_count() > 1:
+                train_step = _compiled_in_step(train_step, state, batch)
             state, metrics = train_step(state, batch)
             # Placed like the rest of the state: an uncommitted scalar here would retrace and recompile the step.
-            state["data_position"] = jax.device_put(
-                {"epoch": jnp.int32(position.epoch), "index": jnp.int32(position.index)}, replicated)
+            state["data_position"] = dict(state["data_position"], **jax.device_put(
+                {"epoch": jnp.int32(position.epoch), "index": jnp.int32(position.index)}, replicated))
             examples_window += global_batch
             done = step + 1
-            if done % config.train.log_every == 0 or done == num_steps:
+            if metrics_log is not None and (done % config.train.log_every == 0 or done == num_steps):
                 metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 now = time.perf_counter()
                 metrics["examples_per_sec"] = examples_window / max(now - t_window, 1e-9)
@@ -219,18 +319,35 @@ def train_and_evaluate(config, workdir) -> dict:
                 logging.info(progress.line(done, loss=metrics["loss"], ego=metrics["ego_loss"],
                                            nbr=metrics["neighbor_loss"]))
             if done % config.train.checkpoint_every == 0 or done == num_steps:
-                checkpointer.save(done, to_host(state))
-    checkpointer.wait()
-    wall = time.perf_counter() - t_start
+                checkpointer.save(done, to_host(state))  # on every process: orbax coordinates the write
+    return state, last_metrics
 
+
+def _compiled_in_step(train_step, state: dict, batch: dict):
+    """``train_step`` compiled for these arguments, once every process has compiled it.
+
+    Processes compile at different speeds (one may find the program in a compilation cache), and the first
+    all-reduce gives a late peer only 30 s on CPU (gloo); the barrier waits as long as compiling takes.
+    """
+    compiled = train_step.lower(state, batch).compile()
+    distributed.barrier("pretrain:compiled")
+    return compiled
+
+
+def _summary(config, state: dict, run_data: RunData, metrics_log: MetricsLog, last_metrics: dict, *, wall: float,
+             start_step: int, resumed: bool, num_devices: int) -> dict:
+    """``summary.json``: the final loss, throughput, the held-out open-loop ADE and the parameter hash."""
     from mdiff_jax.eval import open_loop
 
-    ade = open_loop.ego_ade(config, state["ema_params"], run_data.eval)
-    summary = {
+    # With several processes the parameters are global arrays; the evaluation runs on this process alone.
+    ema_params = state["ema_params"] if jax.process_count() == 1 else to_host(state["ema_params"])
+    ade = open_loop.ego_ade(config, ema_params, run_data.eval)
+    steps = int(state["step"])
+    return {
         "final_loss": last_metrics.get("loss", float("nan")) if last_metrics else _last_logged(metrics_log, "loss"),
-        "steps": int(state["step"]),
+        "steps": steps,
         "wall_s": wall,
-        "examples_per_sec": (int(state["step"]) - start_step) * global_batch / max(wall, 1e-9),
+        "examples_per_sec": (steps - start_step) * config.train.batch_size / max(wall, 1e-9),
         "ade_model": ade["model"],
         "ade_constant_velocity": ade["constant_velocity"],
         # The per-scene errors are heavy-tailed: whether the two means differ needs the paired figures.
@@ -240,12 +357,10 @@ def train_and_evaluate(config, workdir) -> dict:
         "ade_model_better_pct": ade["model_better_pct"],
         "ade_num_scenes": ade["num_scenes"],
         "params_sha256": ckpt.tree_sha256(state["ema_params"], state["params"]),
-        "num_devices": mesh.size,
-        "resumed_from_step": start_step if resuming else None,
+        "num_devices": num_devices,
+        "num_processes": jax.process_count(),
+        "resumed_from_step": start_step if resumed else None,
     }
-    write_json_atomic(workdir / "summary.json", summary)
-    checkpointer.close()
-    return summary
 
 
 def _last_logged(metrics_log: MetricsLog, key: str, default: Any = float("nan")) -> Any:
