@@ -4,6 +4,7 @@ r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
     python -m experiments.benchmark --what=train --config=experiments/configs/paper.py
     python -m experiments.benchmark --what=grpo --config=experiments/configs/tiny.py
     python -m experiments.benchmark --what=kernels --config=experiments/configs/tiny.py
+    python -m experiments.benchmark --what=all --config=experiments/configs/tiny.py   # every figure, with the backend
 
 ``plan``: batch 1, every input slot valid, 10 solver steps: ``plan_ms`` (one strategy), ``plan_all_heads_ms`` (all
 K heads from one encoding), ``encoder_ms``, ``denoiser_ms`` (one DiT call incl. the head), ``compile_s`` (first
@@ -51,7 +52,8 @@ from mdiff_jax.timing import interleaved_median_ms
 from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
-_WHAT = flags.DEFINE_enum("what", "plan", ["plan", "train", "sim", "grpo", "kernels"], "what to time")
+BENCHMARKS = ("plan", "train", "sim", "grpo", "kernels")
+_WHAT = flags.DEFINE_enum("what", "plan", [*BENCHMARKS, "all"], "what to time ('all': each in turn, a JSON line each)")
 _SIM_STEPS = flags.DEFINE_integer("sim_steps", 149, "sim: rollout length in 0.1 s steps")
 _REPEATS = flags.DEFINE_integer("repeats", 30, "timed calls (the median is reported)")
 _BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32, sim: 16, grpo: 8, kernels: the "
@@ -286,22 +288,27 @@ def benchmark_kernels(config, repeats: int, batch: int) -> dict:
             "on_cpu": jax.default_backend() == "cpu", "kernels": kernels}
 
 
-def main(argv):
-    del argv
-    config = _CONFIG.value
-    if _WHAT.value == "plan":
+def _run(what: str, config) -> dict:
+    """One benchmark's figures, tagged with the backend and device that produced them."""
+    if what == "plan":
         result = benchmark_plan(config, _REPEATS.value, _BATCH.value or 1)
-    elif _WHAT.value == "train":
-        host_memory.retain_freed_memory()  # as experiments.pretrain does, before the first computation
+    elif what == "train":
         result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
-    elif _WHAT.value == "grpo":
+    elif what == "grpo":
         result = benchmark_grpo(config, min(_REPEATS.value, 7), _BATCH.value or 8, _GRPO_CONFIG.value)
-    elif _WHAT.value == "kernels":
+    elif what == "kernels":
         result = benchmark_kernels(config, _REPEATS.value, _BATCH.value or min(int(config.train.batch_size), 32))
     else:
         result = benchmark_sim(config, _REPEATS.value, _BATCH.value or 16, _SIM_STEPS.value)
-    result["device"] = jax.devices()[0].device_kind
-    print(json.dumps(result))
+    return {**result, "backend": jax.default_backend(), "device": jax.devices()[0].device_kind}
+
+
+def main(argv):
+    del argv
+    if _WHAT.value in ("train", "all"):
+        host_memory.retain_freed_memory()  # as experiments.pretrain does, before the first computation
+    for what in (BENCHMARKS if _WHAT.value == "all" else (_WHAT.value,)):
+        print(json.dumps(_run(what, _CONFIG.value)), flush=True)
 
 
 if __name__ == "__main__":
