@@ -187,7 +187,7 @@ def _grpo_run(workdir: Path) -> Path:
 
 
 def test_curve_panels_one_per_key_family(tmp_path):
-    from experiments import plot
+    from mdiff_jax.eval import training_curves as plot
 
     records = plot.read_metrics(_grpo_run(tmp_path))
     assert plot.curve_panels(records) == {
