@@ -500,7 +500,7 @@ class Reproduction:
         figures = self.stage("figures", lambda d: self.figures(d, table3["rows"], tradeoff["rows"]))
         results = {"table1": table1["rows"], "table2": table2["rows"], "table3": table3["rows"],
                    "tradeoff": tradeoff["rows"]}
-        if table3.get("speed_cost"):  # absent from a Table 3 stage completed before session 17
+        if table3.get("speed_cost"):  # absent from a Table 3 stage saved by an older version
             results["table3_speed_cost"] = table3["speed_cost"]
         t2 = self.config.table2
         meta = {
