@@ -61,7 +61,7 @@ def small_cfg():
 
 # The longest files first: the two xdist workers (one file at a time, `--dist loadfile`) then start on them and
 # share the many short files at the end, instead of one worker starting the micro reproduction last, alone.
-_LONGEST_FIRST = ("test_reproduce.py", "test_pretrain.py", "test_grpo_run.py")
+_LONGEST_FIRST = ("test_distributed.py", "test_reproduce.py", "test_pretrain.py", "test_grpo_run.py")
 
 
 def pytest_collection_modifyitems(items):
