@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -24,7 +25,10 @@ def test_interleaved_median_ms_takes_turns_call_by_call():
     medians = interleaved_median_ms({"a": lambda i: calls.append(("a", i)),
                                      "b": lambda i: calls.append(("b", i))}, repeats=3)
     assert calls == [("a", 0), ("b", 0), ("a", 0), ("b", 0), ("a", 1), ("b", 1), ("a", 2), ("b", 2)]
-    assert set(medians) == {"a", "b"} and all(m >= 0 for m in medians.values())
+    assert set(medians) == {"a", "b"}
+    # Milliseconds, per name: a sleep lasts at least as long as asked, so these lower bounds hold on any machine.
+    slept = interleaved_median_ms({"short": lambda i: time.sleep(0.002), "long": lambda i: time.sleep(0.02)}, 3)
+    assert slept["short"] >= 2.0 and slept["long"] >= 20.0
 
 
 def test_plan_benchmark_reports_the_planner_it_times():
