@@ -31,6 +31,12 @@ def _micro_config():
     return get_config()
 
 
+# The two-process runs compile the train step in four processes (about three minutes on 2 cores): CI's second
+# stage runs them (.ci/run sets MDIFF_MULTIPROCESS=1), so the main suite stays within its ten minutes.
+multiprocess = pytest.mark.skipif(not os.environ.get("MDIFF_MULTIPROCESS"),
+                                  reason="two-process runs: set MDIFF_MULTIPROCESS=1 (CI's second stage does)")
+
+
 @pytest.fixture(scope="module")
 def micro_data(tmp_path_factory):
     cfg = _micro_config().data
@@ -141,6 +147,7 @@ def pair(tmp_path_factory, micro_data):
     return base / "run", printed
 
 
+@multiprocess
 def test_two_processes_train_as_one_process_with_as_many_devices(one_process, pair):
     workdir, printed = pair
     summary = json.loads((workdir / "summary.json").read_text())
@@ -162,6 +169,7 @@ def test_two_processes_train_as_one_process_with_as_many_devices(one_process, pa
         assert summary[key] == pytest.approx(one[key], abs=1e-5), key
 
 
+@multiprocess
 def test_a_killed_pair_restarted_resumes_as_the_uninterrupted_pair(tmp_path, micro_data, pair):
     workdir, logs = tmp_path / "run", tmp_path / "logs"
     procs = _start_pair(workdir, micro_data, logs)
