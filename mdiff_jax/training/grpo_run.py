@@ -500,7 +500,7 @@ def run_grpo(config, init_workdir, workdir) -> dict:
     t_start, global_step = time.perf_counter(), start_step
     for index, strategy in enumerate(strategies):
         if strategy in results:
-            logging.info("%s: finished in an earlier run, not rerun", strategy)
+            logging.info("%s: already finished in this workdir, not rerun", strategy)
             continue
         results[strategy], saved, global_step = _run_strategy(run, strategy, index, saved, global_step)
     checkpointer.close()
