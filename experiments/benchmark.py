@@ -22,8 +22,8 @@ per-round ratio of the two (``mdiff_jax.rl.grpo.benchmark``). ``kernels``: each 
 :mod:`mdiff_jax.model.cpu_kernels` beside the plain layer it stands in for, at the config's mixer sizes and ``--batch``
 scenes (default: ``train.batch_size``, at most 32): forward and backward of the token and channel mixer Linears, the
 LayerNorm and the dropout on a lane-mixer activation (the token Linear against ``nn.Dense`` on the reference's
-transposed layout, the transposes not counted), the whole lane mixer stem in training (layout and kernels together),
-and an eval-mode denoiser call at batch 1 with and without the aligned agent rows; ``plain_ms``, ``kernel_ms`` and
+transposed layout, the transposes not counted), the whole lane mixer stem in training (layout and kernels together);
+``plain_ms``, ``kernel_ms`` and
 their ratio ``gain`` per kernel (all variants timed in turn, call by call). The whole train step with and without
 the kernels: ``--what=train --config.model.cpu_kernels=True`` / ``False``.
 """
@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import time
-from unittest import mock
 
 import flax.linen as nn
 import jax
@@ -255,27 +254,10 @@ def _stem_case(config, batch: int, kernels: bool):
     return jax.jit(jax.grad(loss)), (params, key)
 
 
-def _agent_rows_case(config, aligned: bool):
-    """An eval-mode denoiser call at batch 1 with the kernels on, compiled with or without aligned agent rows."""
-    config = config.copy_and_resolve_references()
-    config.model.cpu_kernels = True
-    params = network.random_params(config)
-    scene = {k: jnp.asarray(v) for k, v in dense_scene(config, 1).items()}
-    cond = jax.jit(lambda p, s: encode_and_condition(p, config, s)[1])(params, scene)
-    x_t = jnp.zeros(cond.current_states.shape[:2] + (config.data.future_len + 1, 4), jnp.float32)
-    args = (params, cond, x_t, jnp.full((1,), 0.5, jnp.float32))
-    multiple = cpu_kernels.MATMUL_ROW_MULTIPLE if aligned else 1
-    with mock.patch.object(cpu_kernels, "MATMUL_ROW_MULTIPLE", multiple):  # read while tracing, so compile here
-        compiled = jax.jit(lambda p, c, x, t: network.denoise(p, config, c, x, t, jnp.int32(0)),
-                           compiler_options=planning_compiler_options()).lower(*args).compile()
-    return compiled, args
-
-
 def benchmark_kernels(config, repeats: int, batch: int) -> dict:
     """Each CPU kernel beside its plain layer (see the module docstring); ``gain`` = plain_ms / kernel_ms."""
     cases = _kernel_layer_cases(config, batch)
     cases["lane_mixer_stem"] = (_stem_case(config, batch, False), _stem_case(config, batch, True))
-    cases["agent_rows"] = (_agent_rows_case(config, False), _agent_rows_case(config, True))
     functions = {}
     for name, variants in cases.items():
         for variant, (fn, args) in zip(("plain", "kernel"), variants):

@@ -76,7 +76,7 @@ def test_kernel_benchmark_times_each_kernel_beside_its_plain_layer():
     config = get_config()
     result = benchmark.benchmark_kernels(config, repeats=1, batch=2)
     assert set(result["kernels"]) == {"token_mixer_dense", "channel_mixer_dense", "layer_norm", "dropout",
-                                      "lane_mixer_stem", "agent_rows"}
+                                      "lane_mixer_stem"}
     for name, r in result["kernels"].items():
         assert r["plain_ms"] > 0 and r["kernel_ms"] > 0, name
         assert r["gain"] == pytest.approx(r["plain_ms"] / r["kernel_ms"]), name

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from flax import traverse_util
 
-from mdiff_jax.flops import sub_jaxprs
 from mdiff_jax.model import cpu_kernels, network
 from mdiff_jax.model.cpu_kernels import (
     ROW_CHUNK,
@@ -308,46 +307,3 @@ def test_model_gradients_with_kernels_equal_the_plain_models():
     largest = max(float(np.abs(g).max()) for g in flat_plain.values())
     for name in flat_plain:
         _assert_close(name, flat_ours[name], flat_plain[name], rtol=PARITY_TOL, scale=largest)
-
-
-def test_aligned_agent_rows_change_no_real_agent(monkeypatch):
-    """Batch x agents not a multiple of 4 gets masked zero agents appended; the outputs of the real ones must equal
-    an unpadded call's, for all three denoiser entry points, with a scene whose neighbours are partly empty."""
-    kernels = _kernel_config()
-    params = network.random_params(CFG, seed=1)
-    cond = network.precompute_condition(params, kernels, network.encode(params, kernels, padded_scenes()))
-    x_t, t = noisy_trajectories(), jnp.array([0.5, 0.3])
-    head = params["decoder"]["heads"]["aggressive"]
-
-    def calls():  # new functions each time: JAX caches traces by function, and the row multiple is read at tracing
-        return {
-            "denoise": lambda c, x, t: network.denoise(params, kernels, c, x, t, jnp.int32(1)),
-            "all_heads": lambda c, x, t: network.denoise_all_heads(params, kernels, c, x, t),
-            "with_head": lambda c, x, t: network.denoise_with_head(params, kernels, c, x, t, head),
-        }
-
-    batch_one = jax.tree.map(lambda a: a[1:], cond)
-    assert (1 * P) % cpu_kernels.MATMUL_ROW_MULTIPLE and (2 * P) % cpu_kernels.MATMUL_ROW_MULTIPLE  # both padded
-
-    def padded_agents(fn, *args):
-        """The agent counts of every 4-d [B, P', F, 4] ``pad`` output in fn's jaxpr, nested calls included."""
-        def walk(jaxpr):
-            for eqn in jaxpr.eqns:
-                if eqn.primitive.name == "pad" and eqn.outvars[0].aval.ndim == 4:
-                    yield eqn.outvars[0].aval.shape[1]
-                for inner in sub_jaxprs(eqn.params):
-                    yield from walk(inner)
-        return set(walk(jax.make_jaxpr(fn)(*args).jaxpr))
-
-    cases = [("denoise", cond, x_t, t)] + [(name, batch_one, x_t[1:], t[1:]) for name in calls()]
-    for name, c, x, tt in cases:
-        fn = calls()[name]
-        aligned = np.asarray(jax.jit(fn)(c, x, tt))
-        assert padded_agents(fn, c, x, tt) == {P + (-P % (4 // np.gcd(x.shape[0], 4)))}, name
-        with monkeypatch.context() as m:
-            m.setattr(cpu_kernels, "MATMUL_ROW_MULTIPLE", 1)
-            fn = calls()[name]
-            assert not padded_agents(fn, c, x, tt), name
-            plain = np.asarray(jax.jit(fn)(c, x, tt))
-        assert aligned.shape == plain.shape and aligned.shape[-3:] == (P, F, 4), name
-        np.testing.assert_allclose(aligned, plain, atol=1e-5, err_msg=name)

@@ -13,8 +13,6 @@ on loads with it off and the other way round. What each one changes, and why it 
 * :class:`Dropout` (via :func:`hashed_dropout`): the mask is a counter-based hash of each element's index, fused
   into its consumer (threefry's ``bernoulli`` costs ~20 passes over the activations), and hashed again in the
   backward pass instead of being stored. Another mask stream than ``nn.Dropout``'s, the same distribution.
-* :func:`on_aligned_agent_rows`: evaluation-mode DiT calls with batch x agents padded to a multiple of
-  :data:`MATMUL_ROW_MULTIPLE` (few-row products are faster at multiples of 4; a batch-1 plan has 11 agents).
 
 The chunked gradients apply on the CPU backend only; elsewhere those Linears are autodiff's. The gain of each kernel
 alone: ``python -m experiments.benchmark --what=kernels``; each kernel's equivalence to its plain layer:
@@ -24,8 +22,7 @@ alone: ``python -m experiments.benchmark --what=kernels``; each kernel's equival
 from __future__ import annotations
 
 import functools
-import math
-from typing import Callable, Optional, Sequence
+from typing import Optional, Sequence
 
 import flax.linen as nn
 import jax
@@ -416,44 +413,4 @@ def tokens_leading_mix_and_pool(x: jax.Array, mixer_tokens: int, mixer_channels:
     for block in blocks[:-1]:
         x = block(x, train)
     return blocks[-1](x, train, pool=True)
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# DiT rows aligned to a multiple of 4
-# ----------------------------------------------------------------------------------------------------------------
-
-# XLA:CPU multiplies a matrix of few rows by a weight matrix markedly faster when the row count is a multiple of 4:
-# [12, 192] x [192, 768] then [768, 192] takes 66 us against 78 us for 11 rows (and 73 for 10).
-MATMUL_ROW_MULTIPLE = 4
-
-
-def aligning_agents(batch: int, agents: int) -> int:
-    """How many agents to append so that batch x agents (the rows of every DiT matmul) is a multiple of
-    :data:`MATMUL_ROW_MULTIPLE`."""
-    return -agents % (MATMUL_ROW_MULTIPLE // math.gcd(batch, MATMUL_ROW_MULTIPLE))
-
-
-def on_aligned_agent_rows(run: Callable, cond, x_t: jax.Array) -> jax.Array:
-    """``run(cond, x_t)`` (a denoiser call in eval mode, result [..., B, P, 1 + F, 4]) with the agent axis padded so
-    that batch x agents is a multiple of :data:`MATMUL_ROW_MULTIPLE`, the padding sliced off the result.
-
-    The padded agents are zero trajectories masked as self-attention keys (``cond.self_attn_mask``), so every real
-    agent's output is what it is without them: masked keys get exactly zero weight, and the cross-attention, the
-    MLPs and the head act on each token alone. Not for training, where the padding would reshape the dropout masks.
-    """
-    batch, agents = x_t.shape[:2]
-    pad = aligning_agents(batch, agents)
-    if pad == 0:
-        return run(cond, x_t)
-    x_t = jnp.pad(x_t, ((0, 0), (0, pad), (0, 0), (0, 0)))
-    cond = cond.replace(self_attn_mask=jnp.pad(cond.self_attn_mask, ((0, 0), (0, pad)), constant_values=True))
-    return run(cond, x_t)[..., :agents, :, :]
-
-
-def on_aligned_rows(run: Callable[[jax.Array], jax.Array], features: jax.Array) -> jax.Array:
-    """``run(features)`` for a token-wise map of features [B, P, D] (a strategy head), on zero agent rows appended
-    to a multiple of :data:`MATMUL_ROW_MULTIPLE` and sliced off again."""
-    batch, agents = features.shape[:2]
-    padded = jnp.pad(features, ((0, 0), (0, aligning_agents(batch, agents)), (0, 0)))
-    return run(padded)[:, :agents]
 

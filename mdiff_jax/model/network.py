@@ -22,8 +22,8 @@ static argument). With ``train=True`` a ``rng`` must be given; it feeds the ``'d
 is deterministic and exact w.r.t. the reference in eval mode. The network is an x_start (x0-prediction) model only.
 
 With ``config.model.cpu_kernels`` the modules build their layers from :mod:`mdiff_jax.model.cpu_kernels` (same
-parameter tree, same values up to float32 rounding), dropout keys become ``unsafe_rbg`` keys, and eval-mode DiT calls
-run on agent rows padded to a multiple of 4; without it every layer is a plain Flax one.
+parameter tree, same values up to float32 rounding) and dropout keys become ``unsafe_rbg`` keys; without it every
+layer is a plain Flax one.
 """
 
 from __future__ import annotations
@@ -649,10 +649,7 @@ def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
     def run(features):
         return head.apply({"params": head_params}, features, trunk_out.condition)
 
-    if trunk_out.cpu_kernels:
-        out = cpu_kernels.on_aligned_rows(run, trunk_out.features)
-    else:
-        out = run(trunk_out.features)
+    out = run(trunk_out.features)
     return out.reshape(out.shape[:2] + (-1, 4))
 
 
@@ -701,12 +698,8 @@ def apply_selected_head(params: Params, config, trunk_out: TrunkOutput, strategy
 
 def _trunk_then(finish: Callable[[TrunkOutput], jax.Array], params: Params, config, cond: ConditionLike,
                 x_t: jax.Array, t: jax.Array, train: bool, rng: Optional[jax.Array]) -> jax.Array:
-    """``finish(trunk_forward(...))``: the trunk, then heads giving [..., B, P, 1 + F, 4]; with the CPU kernels an
-    eval-mode call runs on agent rows padded to a multiple of 4 (:func:`cpu_kernels.on_aligned_agent_rows`)."""
-    if train or not uses_cpu_kernels(config):
-        return finish(trunk_forward(params, config, cond, x_t, t, train=train, rng=rng))
-    cond, _ = _as_condition(params, config, cond, train, rng)
-    return cpu_kernels.on_aligned_agent_rows(lambda c, x: finish(trunk_forward(params, config, c, x, t)), cond, x_t)
+    """``finish(trunk_forward(...))``: the trunk, then heads giving [..., B, P, 1 + F, 4]."""
+    return finish(trunk_forward(params, config, cond, x_t, t, train=train, rng=rng))
 
 
 def denoise(
