@@ -1,4 +1,4 @@
-"""Trains the default intent head and writes it into the package (``mdiff_jax/intent/data/intent_head.npz``).
+"""Trains the default intent head and writes it where the intent module looks for it (its cache, by default).
 
     python -m experiments.train_intent [--output=FILE.npz] [--size=6000] [--seed=0]
         [--data=mdiff_jax/intent/data/intent_train.jsonl,mdiff_jax/intent/data/intent_dev.jsonl]
@@ -14,15 +14,14 @@ Held-out files are read only to drop such sentences.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 
 from absl import app, flags
 
-from mdiff_jax.intent import dataset, embedding, generate, head, minilm, training
+from mdiff_jax.intent import dataset, embedding, head, training
 
-_OUTPUT = flags.DEFINE_string("output", str(embedding.HEAD_PATH), "Where to write the head (.npz).")
+_OUTPUT = flags.DEFINE_string("output", None, "Where to write the head (.npz; default: the cache).")
 _SIZE = flags.DEFINE_integer("size", 6000, "Generated examples drawn (before duplicates are dropped).")
 _SEED = flags.DEFINE_integer("seed", 0, "Generator and training seed.")
 _DATA = flags.DEFINE_list("data", [str(dataset.TRAIN_PATH), str(dataset.DEV_PATH)],
@@ -38,22 +37,12 @@ def main(argv: list[str]) -> None:
     if len(argv) > 1:
         raise app.UsageError(f"Unexpected arguments: {argv[1:]}")
     start = time.time()
-    generated = generate.generate(_SEED.value, _SIZE.value)
-    clean = training.decontaminate(generated)
-    generated_train, generated_validation = training.split_generated(clean)
-    train_triples = training.from_generated(generated_train)
-    for path in _DATA.value:
-        train_triples = train_triples + training.from_labelled(dataset.load_labelled(path), _SEED.value)
     config = head.HeadConfig(hidden=_HIDDEN.value, epochs=_EPOCHS.value, l2=_L2.value, dropout=_DROPOUT.value,
                              learning_rate=_LEARNING_RATE.value, seed=_SEED.value)
-    trained, report = training.train(train_triples, training.from_generated(generated_validation),
-                                     minilm.default_encoder().encode, config)
-    trained.save(_OUTPUT.value)
-    summary = {"output": _OUTPUT.value, "generated_dropped_as_heldout": len(generated) - len(clean),
-               "generated_train": len(generated_train),
-               "generated_validation": len(generated_validation), "train_triples": len(train_triples),
-               "data": list(_DATA.value), "config": dataclasses.asdict(config),
-               **report, "seconds": round(time.time() - start, 1)}
+    trained, report = training.build_head(_SEED.value, _SIZE.value, _DATA.value, config)
+    output = _OUTPUT.value or str(embedding.default_head_path())
+    trained.save(output)
+    summary = {"output": output, **report, "seconds": round(time.time() - start, 1)}
     print(json.dumps(summary))
 
 

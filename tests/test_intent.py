@@ -46,9 +46,11 @@ def _first_per_category_and_strategy() -> list[dataset.LabelledUtterance]:
     return chosen
 
 
-def test_shipped_head_is_small_and_loads():
-    assert embedding.HEAD_PATH.is_file() and embedding.HEAD_PATH.stat().st_size < 2_000_000
-    loaded = head.Head.load(embedding.HEAD_PATH)
+def test_default_head_is_small_cached_and_keyed_by_its_sources(embedding_backend):
+    path = embedding.default_head_path()
+    assert path.is_file() and path.stat().st_size < 2_000_000  # the backend fixture built or found it
+    assert path.parent.parent == Path(os.environ.get("MDIFF_CACHE_DIR", Path.home() / ".cache" / "mdiff_jax"))
+    loaded = head.Head.load(path)
     assert loaded.w1.shape == (2 * 384 + len(DEFAULT_STRATEGIES), loaded.b1.shape[0])
     assert loaded.w2.shape == (loaded.b1.shape[0], len(head.OUTPUTS)) and 0.1 < loaded.temperature < 20
 

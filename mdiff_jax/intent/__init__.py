@@ -7,8 +7,8 @@
 
 Backends (``backend=``):
 
-* ``"embedding"`` (default, offline): all-MiniLM-L6-v2 in Flax + a trained MLP head (shipped weights,
-  ``data/intent_head.npz``) that reads each turn with the strategy in force and returns calibrated probabilities;
+* ``"embedding"`` (default, offline): all-MiniLM-L6-v2 in Flax + a trained MLP head (trained from the
+  package's data on first use and cached, no weights committed) that reads each turn with the strategy in force and returns calibrated probabilities;
   below a confidence threshold the strategy in force is kept (``Decision.low_confidence``). See
   :mod:`mdiff_jax.intent.embedding`.
 * ``"keyword"``: a hand-written cue lexicon under the general rules of :mod:`mdiff_jax.intent.rules` (baseline).

@@ -4,8 +4,9 @@ Each turn of a conversation is embedded twice, whole and its last clause (the ge
 :mod:`mdiff_jax.intent.rules`; no phrase lists), and read by the head together with the strategy in force before
 it, so negation, contrast, hedging, implicit situations and corrections are all learnt from data
 (:mod:`mdiff_jax.intent.generate` plus the hand-written ``data/intent_train.jsonl`` and ``intent_dev.jsonl``).
-The head's weights ship in the package (``data/intent_head.npz``, about 370 KB), so nothing is trained or
-downloaded at run time; ``python -m experiments.train_intent`` rebuilds them.
+No weights are committed: the first use trains the head from the package's data (deterministic, about two minutes
+on two CPU cores, nothing downloaded) and caches it (``$MDIFF_CACHE_DIR``, default ``~/.cache/mdiff_jax``) under a
+key of everything it is built from; ``python -m experiments.train_intent`` builds it ahead and reports its figures.
 
 Low confidence. The head's probabilities are temperature-calibrated; when the best strategy for a turn is below
 :data:`KEEP_THRESHOLD`, the strategy in force is kept and the decision says so (``Decision.low_confidence``).
@@ -15,6 +16,10 @@ from __future__ import annotations
 
 import collections
 import functools
+import hashlib
+import logging
+import os
+import pathlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -23,7 +28,9 @@ from mdiff_jax.intent import dataset, minilm, rules
 from mdiff_jax.intent.decision import KNOWN_STRATEGIES, Decision
 from mdiff_jax.intent.head import Head
 
-HEAD_PATH = dataset.DATA_DIR / "intent_head.npz"
+# What the default head is built from: a change to any of these builds a new head under a new cache key.
+_HEAD_SOURCES = ("generate.py", "training.py", "head.py", "rules.py", "data/intent_train.jsonl",
+                 "data/intent_dev.jsonl", "data/heldout_v2.jsonl", "data/intent_heldout.jsonl", "data/blind_v2.jsonl")
 # Below this calibrated probability a turn does not change the strategy: under 0.5 the head is more likely wrong
 # than right about the new strategy, and keeping the current one is the safer default. Not tuned on any data.
 KEEP_THRESHOLD = 0.5
@@ -36,9 +43,39 @@ def head_inputs(texts: Sequence[str], encode) -> np.ndarray:
     return np.concatenate([encode(texts), encode([rules.last_clause(text) for text in texts])], axis=1)
 
 
+def default_head_path() -> pathlib.Path:
+    """Where the default head is cached: ``$MDIFF_CACHE_DIR/intent/head_<key>.npz`` (default cache dir
+    ``~/.cache/mdiff_jax``), the key a hash of the files it is built from."""
+    digest = hashlib.sha256()
+    for name in _HEAD_SOURCES:
+        digest.update(name.encode() + b"\0" + (pathlib.Path(__file__).parent / name).read_bytes())
+    root = pathlib.Path(os.environ.get("MDIFF_CACHE_DIR", pathlib.Path.home() / ".cache" / "mdiff_jax"))
+    return root / "intent" / f"head_{digest.hexdigest()[:16]}.npz"
+
+
+def build_default_head(path: pathlib.Path | None = None) -> pathlib.Path:
+    """Trains the default head and writes it to ``path`` (default: the cache), atomically."""
+    from mdiff_jax.intent import training  # training reads this module's head_inputs
+
+    path = pathlib.Path(path or default_head_path())
+    trained, _ = training.build_head()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+    trained.save(partial)
+    os.replace(partial, path)  # two processes building at once each write whole files
+    return path
+
+
 @functools.lru_cache(maxsize=4)
-def load_head(path: str = str(HEAD_PATH)) -> Head:
-    """The shipped head (or another file written by ``Head.save``), loaded once per path."""
+def load_head(path: str | None = None) -> Head:
+    """A head written by ``Head.save``, loaded once per path; by default the cached default head, trained first
+    where the cache lacks it."""
+    if path is None:
+        cached = default_head_path()
+        if not cached.is_file():
+            logging.warning("intent: training the default head into %s (once, about two minutes)", cached)
+            build_default_head(cached)
+        path = str(cached)
     return Head.load(path)
 
 
@@ -53,7 +90,7 @@ class EmbeddingBackend:
 
         Args:
             encoder: sentence encoder; defaults to the shared MiniLM encoder.
-            head: the trained head; defaults to the shipped one.
+            head: the trained head; defaults to the cached default head (:func:`load_head`).
             threshold: calibrated probability a new strategy needs to replace the current one.
 
         Raises:

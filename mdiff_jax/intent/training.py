@@ -136,3 +136,24 @@ def train(train_triples: Triples, validation_triples: Triples, encode: Encode,
         "temperature": temperature,
     }
     return calibrated, report
+
+
+def build_head(seed: int = 0, size: int = 6000, data=(dataset.TRAIN_PATH, dataset.DEV_PATH),
+               config: head.HeadConfig | None = None, encode: Encode | None = None) -> tuple[head.Head, dict]:
+    """The whole recipe: the seeded generated set (held-out sentences dropped), its validation split, the hand-written
+    files of ``data``, MiniLM embeddings, the trained and calibrated head. Returns (head, summary)."""
+    from mdiff_jax.intent import minilm  # the encoder loads its weights only when a head is built
+
+    generated = generate.generate(seed, size)
+    clean = decontaminate(generated)
+    generated_train, generated_validation = split_generated(clean)
+    train_triples = from_generated(generated_train)
+    for path in data:
+        train_triples = train_triples + from_labelled(dataset.load_labelled(path), seed)
+    config = config or head.HeadConfig(seed=seed)
+    trained, report = train(train_triples, from_generated(generated_validation),
+                            encode or minilm.default_encoder().encode, config)
+    summary = {"generated_dropped_as_heldout": len(generated) - len(clean), "generated_train": len(generated_train),
+               "generated_validation": len(generated_validation), "train_triples": len(train_triples),
+               "data": [str(p) for p in data], "config": dataclasses.asdict(config), **report}
+    return trained, summary
