@@ -54,6 +54,19 @@ def random_scene(rng: np.random.Generator, cfg) -> dict[str, np.ndarray]:
     return scene
 
 
+def write_learnable_scenes(out: Path, cfg, num: int = 24) -> Path:
+    """``num`` random scenes in ``out`` whose ego futures drive a straight 1 -> 8 m ramp: a target a micro model can
+    learn, so a few training steps move the loss."""
+    from mdiff_jax.data import io
+
+    rng = np.random.default_rng(0)
+    for i in range(num):
+        scene = random_scene(rng, cfg)
+        scene["ego_agent_future"][:, 0] = np.linspace(1, 8, cfg.future_len)
+        io.save_scene(out / f"scene_{i:03d}.npz", scene, cfg)
+    return out
+
+
 @pytest.fixture
 def small_cfg():
     return small_data_config()

@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import random_scene
-from mdiff_jax.data import io
+from conftest import write_learnable_scenes
 from mdiff_jax.data.loader import BatchIterator, SceneDataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,14 +38,7 @@ multiprocess = pytest.mark.skipif(not os.environ.get("MDIFF_MULTIPROCESS"),
 
 @pytest.fixture(scope="module")
 def micro_data(tmp_path_factory):
-    cfg = _micro_config().data
-    out = tmp_path_factory.mktemp("micro_data")
-    rng = np.random.default_rng(0)
-    for i in range(24):
-        scene = random_scene(rng, cfg)
-        scene["ego_agent_future"][:, 0] = np.linspace(1, 8, cfg.future_len)  # a learnable, non-trivial target
-        io.save_scene(out / f"scene_{i:03d}.npz", scene, cfg)
-    return out
+    return write_learnable_scenes(tmp_path_factory.mktemp("micro_data"), _micro_config().data)
 
 
 def _env(devices: int) -> dict:

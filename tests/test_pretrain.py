@@ -13,8 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import random_scene
-from mdiff_jax.data import io
+from conftest import write_learnable_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "tests/configs/micro.py"
@@ -29,14 +28,7 @@ def _micro_config():
 
 @pytest.fixture(scope="module")
 def micro_data(tmp_path_factory):
-    cfg = _micro_config().data
-    out = tmp_path_factory.mktemp("micro_data")
-    rng = np.random.default_rng(0)
-    for i in range(24):
-        scene = random_scene(rng, cfg)
-        scene["ego_agent_future"][:, 0] = np.linspace(1, 8, cfg.future_len)  # a learnable, non-trivial target
-        io.save_scene(out / f"scene_{i:03d}.npz", scene, cfg)
-    return out
+    return write_learnable_scenes(tmp_path_factory.mktemp("micro_data"), _micro_config().data)
 
 
 def _command(workdir: Path, data: Path, *overrides: str) -> list[str]:
