@@ -45,6 +45,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mdiff_jax.constants import wrap_angle  # the floor modulo of the reference's normalize_angle
+
 Array = jax.Array
 
 # Half-ranges of the uniform noise on [x, y, yaw, vx, vy, ax, ay, steering angle, yaw rate] (reference defaults).
@@ -73,11 +75,6 @@ _GEOMETRY = {
 def _per_scene(v: Array, ndim: int) -> Array:
     """Reshapes a (B,) array to broadcast against an array of ``ndim`` dimensions with a leading batch axis."""
     return v.reshape(v.shape + (1,) * (ndim - 1))
-
-
-def _wrap_angle(angle: Array) -> Array:
-    """Wraps angles to [-pi, pi) with a floor modulo, as the reference's ``normalize_angle``."""
-    return jnp.mod(angle + jnp.pi, 2.0 * jnp.pi) - jnp.pi
 
 
 def draw_perturbation(rng: Array, batch_size: int, *, low: Sequence[float] = DEFAULT_LOW,
@@ -186,7 +183,7 @@ def quintic_refine(state: Array, ego_future: Array, *, num_refine: int = NUM_REF
     xT, yT, thetaT = end[:, 0], end[:, 1], end[:, 2]
     vT = jnp.linalg.norm(end[:, :2] - before[:, :2], axis=-1) / dt
     aT = jnp.linalg.norm(end[:, :2] - 2.0 * before[:, :2] + before2[:, :2], axis=-1) / dt**2
-    omegaT = _wrap_angle(end[:, 2] - before[:, 2]) / dt
+    omegaT = wrap_angle(end[:, 2] - before[:, 2]) / dt
 
     c0, s0, cT, sT = jnp.cos(theta0), jnp.sin(theta0), jnp.cos(thetaT), jnp.sin(thetaT)
     bx = jnp.stack([x0, v0 * c0, a0 * c0 - v0 * s0 * omega0, xT, vT * cT, aT * cT - vT * sT * omegaT], axis=-1)
