@@ -87,7 +87,7 @@ def plan_all_strategies(params, scene: Mapping, rng: jax.Array, *, config) -> ja
     def denoise_fn(x_t, t):
         trunk = network.trunk_forward(params, config, cond, x_t, t, plans_per_scene=k)
         return jnp.concatenate([
-            network.apply_head(head, trunk.replace(features=trunk.features[:, i * agents:(i + 1) * agents]))
+            network.apply_head(head, trunk.agents(i * agents, (i + 1) * agents))
             for i, head in enumerate(heads)
         ], axis=1)
 

@@ -494,3 +494,35 @@ def test_ego_status_switch(params, scenes):
     with pytest.raises(ValueError, match="ego_status must be '' or one of .*'kinematics'.*got 'speed'"):
         network.ego_status_channels("speed")
     assert network.ego_status_channels(True) == "velocity" and network.ego_status_channels(False) == ""
+
+
+def test_x0_skip_preconditions_every_head_path(params, scenes, encoded):
+    """With ``x0_skip_sigma_data`` the x0 is c_skip x_t + c_out F: against the plain network's F, for the selected
+    head, all heads at once, and a head's agent slice; at t -> 0 the skip returns x_t itself, and the K-plans-at-once
+    planner still equals each head's own plan."""
+    from mdiff_jax.diffusion.sde import VPSDE, x0_skip_scalings
+
+    skip = CFG.copy_and_resolve_references()
+    skip.model.x0_skip_sigma_data = 0.5
+    x_t, t = noisy_trajectories(), jnp.array([0.02, 0.7])
+    cond = condition_jit(params, encoded)
+    c_skip, c_out = x0_skip_scalings(VPSDE(), t, 0.5)
+    c_skip, c_out = np.asarray(c_skip)[:, None, None, None], np.asarray(c_out)[:, None, None, None]
+    plain_f = np.asarray(all_heads_jit(params, cond, x_t, t))
+    expected = c_skip * np.asarray(x_t) + c_out * plain_f
+    got_all = jax.jit(lambda p: network.denoise_all_heads(p, skip, cond, x_t, t))(params)
+    np.testing.assert_allclose(np.asarray(got_all), expected, atol=1e-5)
+    got_one = jax.jit(lambda p: network.denoise(p, skip, cond, x_t, t, jnp.int32(2)))(params)
+    np.testing.assert_allclose(np.asarray(got_one), expected[2], atol=1e-5)
+    trunk = jax.jit(lambda p: network.trunk_forward(p, skip, cond, x_t, t))(params)
+    ego_only = network.apply_head(params["decoder"]["heads"]["base"], trunk.agents(0, 1))
+    np.testing.assert_allclose(np.asarray(ego_only), expected[0][:, :1], atol=1e-5)
+    near_zero = jax.jit(lambda p: network.denoise(p, skip, cond, x_t, jnp.full((2,), 1e-7), 0))(params)
+    np.testing.assert_allclose(np.asarray(near_zero), np.asarray(x_t), atol=1e-3)
+    assert np.abs(np.asarray(got_one) - np.asarray(denoise_jit(params, cond, x_t, t, jnp.int32(2)))).max() > 0.1
+
+    rng = jax.random.key(4)
+    one_by_one = np.stack([np.asarray(jax.jit(functools.partial(planner.plan, config=skip))(
+        params, scenes, jnp.int32(sid), rng)) for sid in range(K)])
+    together = np.asarray(jax.jit(functools.partial(planner.plan_all_strategies, config=skip))(params, scenes, rng))
+    np.testing.assert_allclose(together, one_by_one, atol=5e-4)

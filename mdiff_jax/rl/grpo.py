@@ -184,7 +184,7 @@ def _denoiser(config, sampler: _Sampler, head, record: bool):
         x0_hat = network.apply_head(head, trunk_out)
         if not record:
             return x0_hat
-        return x0_hat, trunk_out.replace(features=trunk_out.features[:, :1])
+        return x0_hat, trunk_out.agents(0, 1)
 
     return denoise
 
