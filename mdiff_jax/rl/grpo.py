@@ -285,17 +285,25 @@ def _mc_samples(rollout, sampler: _Sampler, head, keys: jax.Array, split, x_spli
 
 
 def _sample_old_group(rollout, sampler: _Sampler, head, keys: jax.Array, mc_samples: int, split) -> Rollout:
-    """The group for the trajectory-level ratio: the first ``mc_samples`` members as their own vmap.
+    """The group for the trajectory-level ratio, its first ``mc_samples`` members the old policy's Monte Carlo
+    samples.
 
-    They are the old policy's Monte Carlo samples and must be computed exactly as the current policy's replay of
-    the same keys (same batch shape), or float rounding that depends on the batch size breaks rho == 1 on-policy
-    (observed: 1.5e-5 with one vmap over G on CPU). With ``split`` they also return the state entering that step.
+    Those must be computed exactly as the current policy's replay of the same keys (same batch shape), or float
+    rounding that depends on the batch size breaks rho == 1 on-policy (observed: 1.5e-5 with one vmap over G on
+    CPU). The replay runs from the state entering step ``split`` (returned as ``x_split``), so with a split only the
+    steps after it need their own vmap; the steps before it run as one vmap over the whole group.
     """
-    first, x_split = _mc_samples(rollout, sampler, head, keys[:mc_samples], split)
-    if mc_samples == keys.shape[0]:
-        return Rollout(first, x_split=x_split)
-    rest = _sample_members(rollout, sampler, head, keys[mc_samples:])[0]
-    return Rollout(jnp.concatenate([first, rest]), x_split=x_split)
+    if split is None:
+        first = _sample_members(rollout, sampler, head, keys[:mc_samples])[0]
+        if mc_samples == keys.shape[0]:
+            return Rollout(first)
+        rest = _sample_members(rollout, sampler, head, keys[mc_samples:])[0]
+        return Rollout(jnp.concatenate([first, rest]))
+    x_split = _sample_members(rollout, sampler, head, keys, stop=split)[0]
+    parts = [slice(0, mc_samples)] + ([slice(mc_samples, None)] if mc_samples < keys.shape[0] else [])
+    finish = [_sample_members(rollout, sampler, head, keys[part], x_start=x_split[part], start=split)[0]
+              for part in parts]
+    return Rollout(jnp.concatenate(finish), x_split=x_split[:mc_samples])
 
 
 def make_group_sampler(config) -> Callable:

@@ -92,13 +92,11 @@ from typing import Callable, Mapping, NamedTuple
 
 import jax.numpy as jnp
 
+from mdiff_jax.constants import DT, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
 from mdiff_jax.sim.geometry import DRIVABLE_TOLERANCE
 
 Array = jnp.ndarray
 
-EGO_WIDTH = 2.297
-EGO_LENGTH = 5.176
-EGO_REAR_AXLE_TO_CENTER = 1.461
 _TINY = 1e-12
 # Weight tables of ``config.grpo.rewards`` (``mdiff_jax.rl.config.reward_config``).
 DESIGNS = ("explicit", "implicit", "paper")
@@ -121,7 +119,7 @@ class RewardSettings:
             lane set's coverage are not judged off road.
     """
 
-    dt: float = 0.1
+    dt: float = DT
     ego_width: float = EGO_WIDTH
     ego_length: float = EGO_LENGTH
     rear_axle_to_center: float = EGO_REAR_AXLE_TO_CENTER
