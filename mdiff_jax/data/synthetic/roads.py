@@ -550,38 +550,60 @@ def build_straight_or_curve(rng: np.random.Generator, curved: bool) -> RoadNetwo
     return network
 
 
-def build_intersection(rng: np.random.Generator) -> RoadNetwork:
-    """A signalised four-way intersection with left, straight and right connectors from every approach.
+# From an approach (heading into the centre), each movement's exit arm is this many arms on (arms are
+# counter-clockwise, so the arm to the left is one back).
+_INTERSECTION_ARM_STEPS = {Maneuver.TURN_LEFT: -1, Maneuver.GO_STRAIGHT: 2, Maneuver.TURN_RIGHT: 1}
 
-    Arms have one or two lanes each way. Left turns leave from the leftmost lane into the leftmost exit lane, right
-    turns from the rightmost lane, straight movements from every lane into the same lane. The ego approaches from
-    arm 0 and turns left, goes straight or turns right.
-    """
+
+@dataclasses.dataclass
+class _IntersectionLayout:
+    """The random choices that shape a four-way intersection, drawn before any section is built."""
+
+    num_lanes: int  # each way, on every arm
+    lane_width: float
+    with_crosswalks: bool
+    box: float  # stop-line distance from the centre
+    arm_limits: list  # (speed limit, known) per arm
+    ego_distance: float  # the ego starts this far before its stop line
+    maneuver: Maneuver  # the ego's
+    rotation: float
+    arm_angles: np.ndarray
+    arm_lengths: np.ndarray
+
+
+def _intersection_layout(rng: np.random.Generator) -> _IntersectionLayout:
+    """Lanes, crosswalks, limits, the ego's start and manoeuvre, and the arms' directions and lengths."""
     num_lanes = _lane_count(rng, (1, 2), (0.45, 0.55))
     lane_width = rng.uniform(3.2, 3.7)
     with_crosswalks = rng.random() < 0.6
-    box = num_lanes * lane_width + 5.0 + (4.0 if with_crosswalks else 0.0)  # stop-line distance from the centre
+    box = num_lanes * lane_width + 5.0 + (4.0 if with_crosswalks else 0.0)
     limit_choices = URBAN_LIMITS
     arm_limits = [draw_limit(rng, limit_choices) for _ in range(4)]
-    ego_distance = rng.uniform(15.0, 140.0)  # ego start: this far before its stop line
+    ego_distance = rng.uniform(15.0, 140.0)
     maneuver = Maneuver(rng.choice([Maneuver.TURN_LEFT, Maneuver.GO_STRAIGHT, Maneuver.TURN_RIGHT], p=(0.3, 0.4, 0.3)))
-    movements = {Maneuver.TURN_LEFT: -1, Maneuver.GO_STRAIGHT: 2, Maneuver.TURN_RIGHT: 1}
-    ego_exit = movements[maneuver] % 4
+    ego_exit = _INTERSECTION_ARM_STEPS[maneuver] % 4
     rotation = rng.uniform(-np.pi, np.pi)
     arm_angles = rotation + np.arange(4) * np.pi / 2 + rng.uniform(-0.08, 0.08, size=4)
     # Arms are as long as the ego needs (its approach and exit) and 170 m otherwise, to keep the map small.
     arm_lengths = np.full(4, 170.0)
     arm_lengths[0] = max(ego_distance + 150.0, 180.0)
     arm_lengths[ego_exit] = max(170.0, box + route_length_needed(max(lim for lim, _ in arm_limits)) - ego_distance)
+    return _IntersectionLayout(num_lanes, lane_width, with_crosswalks, box, arm_limits, ego_distance, maneuver,
+                               rotation, arm_angles, arm_lengths)
 
-    network = RoadNetwork(RoadType.INTERSECTION, [], [], ego=None, urban=True)
+
+def _intersection_arms(rng, network: RoadNetwork, layout: _IntersectionLayout) -> tuple[list, list, list]:
+    """Adds every arm's two carriageways, from its outer end to the stop line and back.
+
+    Returns (inbound section per arm, outbound section per arm, carriageway spec per arm).
+    """
     inbound, outbound, specs = [], [], []
     for k in range(4):
-        u = np.array([np.cos(arm_angles[k]), np.sin(arm_angles[k])])
-        radii = np.array([arm_lengths[k], box])
+        u = np.array([np.cos(layout.arm_angles[k]), np.sin(layout.arm_angles[k])])
+        radii = np.array([layout.arm_lengths[k], layout.box])
         axis_line = radii[:, None] * u
-        limit, known = arm_limits[k]
-        spec = CarriagewaySpec(num_lanes, lane_width, 0.0, (limit, limit), (known, known))
+        limit, known = layout.arm_limits[k]
+        spec = CarriagewaySpec(layout.num_lanes, layout.lane_width, 0.0, (limit, limit), (known, known))
         fwd, bwd = _two_way_road(rng, axis_line, spec, spec)
         fwd.arm = bwd.arm = k
         inbound.append(len(network.sections))
@@ -589,11 +611,47 @@ def build_intersection(rng: np.random.Generator) -> RoadNetwork:
         outbound.append(len(network.sections))
         network.sections.append(bwd)
         specs.append(spec)
+    return inbound, outbound, specs
 
-    # Connectors. From arm a (heading into the centre), the arm to the left is a-1 (arms are counter-clockwise).
+
+def _connector(layout: _IntersectionLayout, sec_in: Section, j_in: int, arm_in: int, sec_out: Section, j_out: int,
+               arm_out: int) -> Section:
+    """The one-lane connector from lane j_in at the stop line of ``sec_in`` to lane j_out at the start of ``sec_out``.
+
+    It is signalised by its approach's light, at the lower of the two arms' limits (known only if both are).
+    """
+    start, h0 = sec_in.pose(sec_in.length, sec_in.slot_offset[j_in])
+    end, h1 = sec_out.pose(0.0, sec_out.slot_offset[j_out])
+    curve = geometry.smooth_connector(start, float(h0), end, float(h1))
+    limit_in, known_in = layout.arm_limits[arm_in]
+    limit_out, known_out = layout.arm_limits[arm_out]
+    limit = min(limit_in, limit_out)
+    connector = section_from_polyline(
+        curve,
+        slot_offset=np.zeros(1),
+        slot_width=np.full(1, layout.lane_width),
+        slot_start=np.zeros(1),
+        slot_end=np.zeros(1),
+        speed_limit=np.array([limit, limit]),
+        limit_known=np.array([known_in and known_out] * 2),
+        kind=SectionKind.CONNECTOR,
+        light=arm_in,
+        arm=arm_in,
+    )
+    connector.slot_end[:] = connector.length
+    connector.breaks = np.array([0.0, connector.length])
+    return connector
+
+
+def _intersection_connectors(network: RoadNetwork, layout: _IntersectionLayout, inbound: list, outbound: list) -> dict:
+    """Adds the connectors of every movement from every approach (lanes as :func:`build_intersection` says), linked.
+
+    Returns {(arm, movement, entry slot): (connector, exit arm, exit slot)}.
+    """
+    num_lanes = layout.num_lanes
     connector_of = {}
     for a in range(4):
-        for movement, arm_step in movements.items():
+        for movement, arm_step in _INTERSECTION_ARM_STEPS.items():
             e = (a + arm_step) % 4
             if movement == Maneuver.TURN_LEFT:
                 slot_pairs = [(0, 0)]
@@ -603,49 +661,36 @@ def build_intersection(rng: np.random.Generator) -> RoadNetwork:
                 slot_pairs = [(j, j) for j in range(num_lanes)]
             for j_in, j_out in slot_pairs:
                 sec_in, sec_out = network.sections[inbound[a]], network.sections[outbound[e]]
-                start, h0 = sec_in.pose(sec_in.length, sec_in.slot_offset[j_in])
-                end, h1 = sec_out.pose(0.0, sec_out.slot_offset[j_out])
-                curve = geometry.smooth_connector(start, float(h0), end, float(h1))
-                limit_in, known_in = arm_limits[a]
-                limit_out, known_out = arm_limits[e]
-                limit = min(limit_in, limit_out)
-                connector = section_from_polyline(
-                    curve,
-                    slot_offset=np.zeros(1),
-                    slot_width=np.full(1, lane_width),
-                    slot_start=np.zeros(1),
-                    slot_end=np.zeros(1),
-                    speed_limit=np.array([limit, limit]),
-                    limit_known=np.array([known_in and known_out] * 2),
-                    kind=SectionKind.CONNECTOR,
-                    light=a,
-                    arm=a,
-                )
-                connector.slot_end[:] = connector.length
-                connector.breaks = np.array([0.0, connector.length])
+                connector = _connector(layout, sec_in, j_in, a, sec_out, j_out, e)
                 index = len(network.sections)
                 network.sections.append(connector)
                 network.links.append(Link(inbound[a], j_in, index, 0))
                 network.links.append(Link(index, 0, outbound[e], j_out))
                 connector_of[(a, movement, j_in)] = (index, e, j_out)
+    return connector_of
 
+
+def _intersection_lights(rng: np.random.Generator) -> LightSchedule:
+    """One phase per approach in a random order, with random greens and cycle offset."""
     green = rng.uniform(7.0, 14.0, size=4)
-    network.lights = LightSchedule(
+    return LightSchedule(
         order=np.roll(np.arange(4), -int(rng.integers(4))),
         green=green,
         yellow=3.0,
         all_red=2.5,
         offset=rng.uniform(0.0, green.sum() + 4 * 5.5),
     )
-    corners = [box * np.array([np.cos(t), np.sin(t)]) * np.sqrt(2) for t in rotation + np.pi / 4 + np.arange(4) * np.pi / 2]
-    network.intersection = np.array(corners)
 
-    # The ego: arm 0, its movement, one of the lanes that movement leaves from.
+
+def _intersection_ego(rng, network: RoadNetwork, layout: _IntersectionLayout, inbound: list, outbound: list,
+                      connector_of: dict) -> EgoPlan:
+    """The ego's plan: arm 0, its movement, one of the lanes that movement leaves from."""
+    maneuver, ego_distance = layout.maneuver, layout.ego_distance
     candidates = [key for key in connector_of if key[0] == 0 and key[1] == maneuver]
     _, _, j_in = candidates[int(rng.integers(len(candidates)))]
     connector, e, j_out = connector_of[(0, maneuver, j_in)]
     sec_in = network.sections[inbound[0]]
-    network.ego = EgoPlan(
+    return EgoPlan(
         route=[
             RouteStep(inbound[0], j_in, sec_in.length - ego_distance, j_in, sec_in.length),
             RouteStep(connector, 0, 0.0, 0, network.sections[connector].length),
@@ -654,14 +699,39 @@ def build_intersection(rng: np.random.Generator) -> RoadNetwork:
         maneuver=maneuver,
     )
 
-    if with_crosswalks:
-        for k in range(4):
-            u = np.array([np.cos(arm_angles[k]), np.sin(arm_angles[k])])
-            n = np.array([-u[1], u[0]])
-            half = num_lanes * lane_width + 0.3
-            r0, r1 = box - 3.5, box - 0.5
-            network.crosswalks.append(np.array([r0 * u + half * n, r1 * u + half * n, r1 * u - half * n, r0 * u - half * n]))
-    _intersection_pedestrians(rng, network, arm_angles, box, num_lanes * lane_width, with_crosswalks)
+
+def _intersection_crosswalks(network: RoadNetwork, layout: _IntersectionLayout) -> None:
+    """A 3 m crosswalk across every arm, just outside the stop lines."""
+    for k in range(4):
+        u = np.array([np.cos(layout.arm_angles[k]), np.sin(layout.arm_angles[k])])
+        n = np.array([-u[1], u[0]])
+        half = layout.num_lanes * layout.lane_width + 0.3
+        r0, r1 = layout.box - 3.5, layout.box - 0.5
+        corners = [r0 * u + half * n, r1 * u + half * n, r1 * u - half * n, r0 * u - half * n]
+        network.crosswalks.append(np.array(corners))
+
+
+def build_intersection(rng: np.random.Generator) -> RoadNetwork:
+    """A signalised four-way intersection with left, straight and right connectors from every approach.
+
+    Arms have one or two lanes each way. Left turns leave from the leftmost lane into the leftmost exit lane, right
+    turns from the rightmost lane, straight movements from every lane into the same lane. The ego approaches from
+    arm 0 and turns left, goes straight or turns right.
+    """
+    layout = _intersection_layout(rng)
+    box = layout.box
+    network = RoadNetwork(RoadType.INTERSECTION, [], [], ego=None, urban=True)
+    inbound, outbound, specs = _intersection_arms(rng, network, layout)
+    connector_of = _intersection_connectors(network, layout, inbound, outbound)
+    network.lights = _intersection_lights(rng)
+    corners = [box * np.array([np.cos(t), np.sin(t)]) * np.sqrt(2)
+               for t in layout.rotation + np.pi / 4 + np.arange(4) * np.pi / 2]
+    network.intersection = np.array(corners)
+    network.ego = _intersection_ego(rng, network, layout, inbound, outbound, connector_of)
+    if layout.with_crosswalks:
+        _intersection_crosswalks(network, layout)
+    half_road = layout.num_lanes * layout.lane_width
+    _intersection_pedestrians(rng, network, layout.arm_angles, box, half_road, layout.with_crosswalks)
     _roadside(
         rng,
         network,
