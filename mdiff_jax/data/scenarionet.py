@@ -863,6 +863,133 @@ def _window_index(current: int, time_len: int, length: int, num_steps: int) -> t
     return np.clip(steps, 0, num_steps - 1), (steps >= 0) & (steps < num_steps)
 
 
+def _check_ego_observed(src: SourceScene, idx: np.ndarray, present: np.ndarray) -> None:
+    """Raises SkipWindow where the ego is unobserved, or has an unrepairable glitch, at a window step in the log."""
+    missing = present & ~src.valid[src.ego, idx]
+    if missing.any():
+        k = int(np.argmax(missing))
+        raise SkipWindow("ego_invalid", f"ego unobserved at window step {k} (source step {int(idx[k])})")
+    if src.ego_dropped is not None and (present & src.ego_dropped[idx]).any():
+        raise SkipWindow("glitch", _ego_glitch_detail(src, idx[present]))
+
+
+def _ego_track(src: SourceScene, frame: EgoFrame, idx: np.ndarray) -> dict:
+    """The ego's window [W] in ``frame``: ``xy``, ``heading``, ``velocity``, ``accel``, ``yaw_rate``."""
+    e = src.ego
+    return {
+        "xy": frame.points(src.xy[e, idx]),
+        "heading": frame.headings(src.heading[e, idx]),
+        "velocity": frame.vectors(src.velocity[e, idx]),
+        "accel": frame.vectors(src.ego_accel[idx]),
+        "yaw_rate": src.ego_yaw_rate[idx],
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class _WindowTracks:
+    """The window's other tracks in the ego frame (the ego row excluded, unsupported types never chosen).
+
+    ``rows`` [N]: their rows in the source; ``kind`` [N]; ``valid``, ``xy``, ``heading``, ``velocity`` per window step
+    [N, W, ...] (invalid before the log); ``size`` [N, 2] (:func:`_sizes`); ``distance_now`` [N]: to the ego now.
+    """
+
+    rows: np.ndarray
+    kind: np.ndarray
+    valid: np.ndarray
+    xy: np.ndarray
+    heading: np.ndarray
+    velocity: np.ndarray
+    size: np.ndarray
+    distance_now: np.ndarray
+
+
+def _window_tracks(src: SourceScene, frame: EgoFrame, idx: np.ndarray, present: np.ndarray, now: int) -> _WindowTracks:
+    """The other tracks of the window (:class:`_WindowTracks`)."""
+    others = np.flatnonzero((np.arange(len(src.ids)) != src.ego) & (src.kind >= 0))
+    valid = src.valid[others][:, idx] & present[None]
+    xy = frame.points(src.xy[others][:, idx])
+    return _WindowTracks(rows=others, kind=src.kind[others], valid=valid, xy=xy,
+                         heading=frame.headings(src.heading[others][:, idx]),
+                         velocity=frame.vectors(src.velocity[others][:, idx]),
+                         size=_sizes(src.size[others][:, idx], valid, now),
+                         distance_now=np.linalg.norm(xy[:, now], axis=-1))
+
+
+def _fill_neighbours(scene: dict, tracks: _WindowTracks, present: np.ndarray, now: int, data_config) -> np.ndarray:
+    """Writes ``neighbor_agents_past`` / ``neighbor_agents_future`` and returns the chosen rows of ``tracks``
+    (:func:`select_neighbours`)."""
+    c = data_config
+    tl, future_len = c.time_len, c.future_len
+    future = slice(now + 1, now + 1 + future_len)
+    chosen = select_neighbours(tracks.kind, tracks.valid[:, now], tracks.distance_now, c.agent_num)
+    past = np.arange(tl)
+    # A past frame the agent was not seen in repeats its nearest observed frame.
+    frames = past[nearest_fill(tracks.valid[chosen][:, past])] if len(chosen) else np.zeros((0, tl), np.int64)
+    rows = chosen[:, None]
+    h = tracks.heading[rows, frames]
+    sizes = np.broadcast_to(tracks.size[chosen][:, None, :], h.shape + (2,))
+    one_hot = np.broadcast_to(np.eye(3)[tracks.kind[chosen]][:, None, :], h.shape + (3,))
+    past_rows = np.concatenate([tracks.xy[rows, frames], np.cos(h)[..., None], np.sin(h)[..., None],
+                                tracks.velocity[rows, frames], sizes, one_hot], -1)
+    past_rows = np.where(present[:tl, None], past_rows, 0.0)  # before the log: invalid, all zero
+    scene["neighbor_agents_past"] = padded(past_rows.reshape(len(chosen), tl, c.agent_state_dim), c.agent_num)
+    future_rows = np.concatenate([tracks.xy[chosen, future], tracks.heading[chosen, future][..., None]], -1)
+    future_rows = np.where(tracks.valid[chosen, future][..., None], future_rows, 0.0)
+    scene["neighbor_agents_future"] = padded(future_rows.reshape(len(chosen), future_len, 3), c.agent_num)
+    return chosen
+
+
+def _fill_static_objects(scene: dict, src: SourceScene, tracks: _WindowTracks, now: int, data_config) -> np.ndarray:
+    """Writes ``static_objects`` (the nearest static tracks seen now) and returns their rows of ``tracks``."""
+    c = data_config
+    kind, distance_now = tracks.kind, tracks.distance_now
+    statics = np.flatnonzero((kind == STATIC) & tracks.valid[:, now])
+    statics = statics[np.argsort(distance_now[statics], kind="stable")][: c.static_objects_num]
+    hs = tracks.heading[statics, now]
+    static_rows = np.concatenate([tracks.xy[statics, now], np.cos(hs)[:, None], np.sin(hs)[:, None],
+                                  tracks.size[statics], np.eye(4)[src.static_type[tracks.rows][statics]]], -1)
+    scene["static_objects"] = padded(static_rows.reshape(len(statics), c.static_objects_state_dim),
+                                      c.static_objects_num)
+    return statics
+
+
+def _fill_lanes(scene: dict, src: SourceScene, route: Sequence[int], frame: EgoFrame, current: int,
+                data_config) -> None:
+    """Writes the lane and route-lane keys (:func:`fill_lane_slots`) with the lights at ``current``.
+
+    Raises:
+      SkipWindow: no lane lies within :data:`QUERY_RADIUS` of the ego.
+    """
+    lanes = src.lanes
+    lane_distance = _lane_distances(lanes, frame)
+    if not (lane_distance <= QUERY_RADIUS).any():
+        raise SkipWindow("no_lanes", f"no lane within {QUERY_RADIUS:.0f} m of the ego")
+    light_now = src.lights[:, current]
+    on_route = np.zeros(len(lanes), bool)
+    on_route[list(route)] = True
+    fill_lane_slots(scene, data_config, frame, lanes.polylines, lane_distance, on_route, light_now, lanes.speed_limit,
+                    lanes.has_speed_limit)
+
+
+def _window_keys(src: SourceScene, current: int, length: int, now: int, time_len: int) -> dict:
+    """The window's bookkeeping keys: its ``sim_*`` length, current index and step, ``map_name``, ``token`` and the
+    ``meta_*`` provenance."""
+    return {
+        "sim_num_steps": np.int32(length),
+        "sim_current_index": np.int32(now),
+        "sim_dt": np.float32(DT),
+        "map_name": np.array(src.map_name),
+        "token": np.array(f"{src.scenario_id}_{current:04d}"),
+        "meta_dataset": np.array(src.dataset),
+        "meta_source_file": np.array(src.name),
+        "meta_current_step": np.int32(current),
+        "meta_logged_past_steps": np.int32(min(current + 1, time_len)),
+        "meta_source_dt": np.float32(src.source_dt),
+        "meta_velocity_derived": np.bool_(src.velocity_derived),
+        "meta_ego_logged_size": np.array(src.ego_size, np.float32),
+    }
+
+
 def convert_window(src: SourceScene, route: Sequence[int], current: int, data_config, sim_future: int) -> dict:
     """All scene arrays (planner keys, ``sim_*``, ``meta_*``) of the window whose current step is ``current``.
 
@@ -874,87 +1001,25 @@ def convert_window(src: SourceScene, route: Sequence[int], current: int, data_co
     length = tl + max(future_len, sim_future)
     idx, present = _window_index(current, tl, length, src.num_steps)
     now = tl - 1
-    e = src.ego
-    missing = present & ~src.valid[e, idx]
-    if missing.any():
-        k = int(np.argmax(missing))
-        raise SkipWindow("ego_invalid", f"ego unobserved at window step {k} (source step {int(idx[k])})")
-    if src.ego_dropped is not None and (present & src.ego_dropped[idx]).any():
-        raise SkipWindow("glitch", _ego_glitch_detail(src, idx[present]))
+    _check_ego_observed(src, idx, present)
 
-    frame = EgoFrame(src.xy[e, current], float(src.heading[e, current]))
-    ego = {
-        "xy": frame.points(src.xy[e, idx]),
-        "heading": frame.headings(src.heading[e, idx]),
-        "velocity": frame.vectors(src.velocity[e, idx]),
-        "accel": frame.vectors(src.ego_accel[idx]),
-        "yaw_rate": src.ego_yaw_rate[idx],
-    }
+    frame = EgoFrame(src.xy[src.ego, current], float(src.heading[src.ego, current]))
+    ego = _ego_track(src, frame, idx)
     future = slice(now + 1, now + 1 + future_len)
     scene = {
         "ego_current_state": ego_current_state(ego, now),
         "ego_agent_future": np.concatenate([ego["xy"], ego["heading"][:, None]], -1)[future].astype(np.float32),
     }
-
-    # Neighbours and static objects (the ego row excluded, unsupported types never chosen).
-    others = np.flatnonzero((np.arange(len(src.ids)) != e) & (src.kind >= 0))
-    kind = src.kind[others]
-    valid = src.valid[others][:, idx] & present[None]
-    xy = frame.points(src.xy[others][:, idx])
-    heading = frame.headings(src.heading[others][:, idx])
-    velocity = frame.vectors(src.velocity[others][:, idx])
-    size = _sizes(src.size[others][:, idx], valid, now)
-    distance_now = np.linalg.norm(xy[:, now], axis=-1)
-    chosen = select_neighbours(kind, valid[:, now], distance_now, c.agent_num)
-    past = np.arange(tl)
-    frames = past[nearest_fill(valid[chosen][:, past])] if len(chosen) else np.zeros((0, tl), np.int64)
-    rows = chosen[:, None]
-    h = heading[rows, frames]
-    sizes = np.broadcast_to(size[chosen][:, None, :], h.shape + (2,))
-    one_hot = np.broadcast_to(np.eye(3)[kind[chosen]][:, None, :], h.shape + (3,))
-    past_rows = np.concatenate([xy[rows, frames], np.cos(h)[..., None], np.sin(h)[..., None], velocity[rows, frames],
-                                sizes, one_hot], -1)
-    past_rows = np.where(present[:tl, None], past_rows, 0.0)  # before the log: invalid, all zero
-    scene["neighbor_agents_past"] = padded(past_rows.reshape(len(chosen), tl, c.agent_state_dim), c.agent_num)
-    future_rows = np.concatenate([xy[chosen, future], heading[chosen, future][..., None]], -1)
-    future_rows = np.where(valid[chosen, future][..., None], future_rows, 0.0)
-    scene["neighbor_agents_future"] = padded(future_rows.reshape(len(chosen), future_len, 3), c.agent_num)
-
-    statics = np.flatnonzero((kind == STATIC) & valid[:, now])
-    statics = statics[np.argsort(distance_now[statics], kind="stable")][: c.static_objects_num]
-    hs = heading[statics, now]
-    static_rows = np.concatenate([xy[statics, now], np.cos(hs)[:, None], np.sin(hs)[:, None], size[statics],
-                                  np.eye(4)[src.static_type[others][statics]]], -1)
-    scene["static_objects"] = padded(static_rows.reshape(len(statics), c.static_objects_state_dim),
-                                      c.static_objects_num)
-
-    # Lanes and route lanes.
-    lanes = src.lanes
-    lane_distance = _lane_distances(lanes, frame)
-    if not (lane_distance <= QUERY_RADIUS).any():
-        raise SkipWindow("no_lanes", f"no lane within {QUERY_RADIUS:.0f} m of the ego")
-    light_now = src.lights[:, current]
-    on_route = np.zeros(len(lanes), bool)
-    on_route[list(route)] = True
-    fill_lane_slots(scene, c, frame, lanes.polylines, lane_distance, on_route, light_now, lanes.speed_limit,
-                    lanes.has_speed_limit)
+    tracks = _window_tracks(src, frame, idx, present, now)
+    chosen = _fill_neighbours(scene, tracks, present, now, c)
+    statics = _fill_static_objects(scene, src, tracks, now, c)
+    _fill_lanes(scene, src, route, frame, current, c)
 
     lane_rows = _sim_lane_records(scene, src, route, frame, ego["xy"][present], idx)
-    _sim_agent_records(scene, src, others, chosen, statics, lane_rows, ego, xy, heading, velocity, valid, size,
-                       present)
+    _sim_agent_records(scene, src, tracks.rows, chosen, statics, lane_rows, ego, tracks.xy, tracks.heading,
+                       tracks.velocity, tracks.valid, tracks.size, present)
     _sim_map_records(scene, src, frame, ego["xy"][present])
-    scene["sim_num_steps"] = np.int32(length)
-    scene["sim_current_index"] = np.int32(now)
-    scene["sim_dt"] = np.float32(DT)
-    scene["map_name"] = np.array(src.map_name)
-    scene["token"] = np.array(f"{src.scenario_id}_{current:04d}")
-    scene["meta_dataset"] = np.array(src.dataset)
-    scene["meta_source_file"] = np.array(src.name)
-    scene["meta_current_step"] = np.int32(current)
-    scene["meta_logged_past_steps"] = np.int32(min(current + 1, tl))
-    scene["meta_source_dt"] = np.float32(src.source_dt)
-    scene["meta_velocity_derived"] = np.bool_(src.velocity_derived)
-    scene["meta_ego_logged_size"] = np.array(src.ego_size, np.float32)
+    scene.update(_window_keys(src, current, length, now, tl))
     return scene
 
 

@@ -130,26 +130,9 @@ def _meta_title(scene: Mapping[str, np.ndarray]) -> str:
     return " | ".join(parts)
 
 
-def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, title: str | None = None):
-    """Draws a scene in the ego frame and returns the matplotlib Axes.
-
-    Layers: lane surfaces and boundaries (route lanes tinted), lane centre lines coloured by traffic light where a
-    light is known, speed limits, crosswalks / intersection (if ``sim_*`` keys are present), static objects,
-    neighbours (box at the current step, fading history, dashed future), the ego box and its expert future coloured
-    by time.
-
-    Args:
-      scene: scene arrays (at least the Diffusion Planner keys).
-      ax: Axes to draw on (a new figure if None).
-      radius: half-width of the view around the ego (metres); the view extends further ahead than behind.
-      title: figure title (default: road type, manoeuvre, style and speed from the ``meta_*`` keys).
-    """
-    if ax is None:
-        _, ax = plt.subplots(figsize=(11, 7), dpi=110)
-    ax.set_facecolor("#fafafa")
-
-    # Map: lane surfaces, then the route tint, then boundaries and centre lines.
-    lanes = scene["lanes"][_valid_rows(scene["lanes"][..., :8])]
+def _draw_lanes(scene: Mapping[str, np.ndarray], ax, lanes: np.ndarray) -> None:
+    """Lane surfaces, the route tint, the junction, boundaries, and centre lines coloured by traffic light where a
+    light is known, with a stop-line marker at the start of each signalised lane."""
     route = scene["route_lanes"][_valid_rows(scene["route_lanes"][..., :8])]
     ax.add_collection(PolyCollection(_lane_polygons(lanes), facecolors=ROAD_COLOR, edgecolors="none", zorder=0))
     ax.add_collection(PolyCollection(_lane_polygons(route), facecolors=ROUTE_COLOR, edgecolors="none", zorder=1))
@@ -164,6 +147,11 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
     for lane, k in zip(lanes, light):
         if k < 3:  # the stop line of a signalised connector
             ax.plot(*lane[0, 0:2], "s", ms=5, color=LIGHT_COLORS[k], mec="k", mew=0.4, zorder=6)
+
+
+def _draw_speed_limits(scene: Mapping[str, np.ndarray], ax, lanes: np.ndarray, radius: float) -> None:
+    """A speed-limit badge (km/h, "?" where unknown) at the middle of each lane in view, skipping lanes whose badge
+    would crowd another's or cover the expert's path."""
     limits = scene["lanes_speed_limit"][: len(lanes), 0]
     known = scene["lanes_has_speed_limit"][: len(lanes), 0]
     ego_path = np.concatenate([np.zeros((1, 2)), scene["ego_agent_future"][:, :2]])
@@ -179,12 +167,18 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
         ax.text(*mid, text, fontsize=6.5, ha="center", va="center", zorder=7, color="#37474f",
                 bbox=dict(boxstyle="circle,pad=0.25", fc="white", ec="#d62728" if has else "#9e9e9e", lw=1.0))
 
-    # Static objects.
+
+def _draw_static_objects(scene: Mapping[str, np.ndarray], ax) -> None:
+    """The static objects' boxes, coloured by type."""
     for row in scene["static_objects"][_valid_rows(scene["static_objects"])]:
         kind = int(np.argmax(row[6:10]))
-        ax.add_patch(plt.Polygon(_box(*row[:6]), closed=True, facecolor=STATIC_COLORS[kind], edgecolor="k", lw=0.4, zorder=4))
+        ax.add_patch(plt.Polygon(_box(*row[:6]), closed=True, facecolor=STATIC_COLORS[kind], edgecolor="k", lw=0.4,
+                                 zorder=4))
 
-    # Neighbours: history fading in, box now, dashed future.
+
+def _draw_neighbours(scene: Mapping[str, np.ndarray], ax) -> None:
+    """Each neighbour's history fading in, its box now (fainter when standing still, with a heading arrow when
+    moving) and its dashed future."""
     past, future = scene["neighbor_agents_past"], scene["neighbor_agents_future"]
     for n in np.flatnonzero(_valid_rows(past)):
         track, kind = past[n], int(np.argmax(past[n, -1, 8:11]))
@@ -203,7 +197,9 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
             ax.arrow(now[0], now[1], now[2] * 0.35 * now[7], now[3] * 0.35 * now[7], width=0.05, head_width=0.5,
                      color="white", zorder=5.5, length_includes_head=True)
 
-    # The ego and its expert future.
+
+def _draw_ego_and_future(scene: Mapping[str, np.ndarray], ax) -> None:
+    """The expert future as points coloured by time (with its colour bar) and the ego box at the origin."""
     ego_future = scene["ego_agent_future"]
     times = np.arange(1, len(ego_future) + 1) * 0.1
     points = ax.scatter(ego_future[:, 0], ego_future[:, 1], c=times, cmap="plasma", s=6, zorder=8)
@@ -212,7 +208,10 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
     offset = float(scene.get("sim_ego_rear_axle_to_center", EGO_REAR_AXLE_TO_CENTER))
     draw_ego(ax, width=width, length=length, rear_axle_to_center=offset)
 
-    # The view: from a little behind the ego to well ahead, and as wide as the lanes in it (at least +-25 m).
+
+def _set_view(ax, lanes: np.ndarray, radius: float) -> None:
+    """Limits, aspect, labels and grid of the ego-frame view."""
+    # From a little behind the ego to well ahead, and as wide as the lanes in it (at least +-25 m).
     x_lo, x_hi = -0.5 * radius, 1.5 * radius
     in_view = [lane[(lane[:, 0] > x_lo) & (lane[:, 0] < x_hi), 1] for lane in lanes]
     lateral = np.concatenate([np.abs(y) for y in in_view] + [np.zeros(1)])
@@ -223,6 +222,32 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
     ax.set_xlabel("x (m, ego forward)")
     ax.set_ylabel("y (m, left)")
     ax.grid(True, lw=0.3, alpha=0.5)
+
+
+def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, title: str | None = None):
+    """Draws a scene in the ego frame and returns the matplotlib Axes.
+
+    Layers: lane surfaces and boundaries (route lanes tinted), lane centre lines coloured by traffic light where a
+    light is known, speed limits, crosswalks / intersection (if ``sim_*`` keys are present), static objects,
+    neighbours (box at the current step, fading history, dashed future), the ego box and its expert future coloured
+    by time.
+
+    Args:
+      scene: scene arrays (at least the Diffusion Planner keys).
+      ax: Axes to draw on (a new figure if None).
+      radius: half-width of the view around the ego (metres); the view extends further ahead than behind.
+      title: figure title (default: road type, manoeuvre, style and speed from the ``meta_*`` keys).
+    """
+    if ax is None:
+        _, ax = plt.subplots(figsize=(11, 7), dpi=110)
+    ax.set_facecolor("#fafafa")
+    lanes = scene["lanes"][_valid_rows(scene["lanes"][..., :8])]
+    _draw_lanes(scene, ax, lanes)
+    _draw_speed_limits(scene, ax, lanes, radius)
+    _draw_static_objects(scene, ax)
+    _draw_neighbours(scene, ax)
+    _draw_ego_and_future(scene, ax)
+    _set_view(ax, lanes, radius)
     ax.set_title(title if title is not None else _meta_title(scene), fontsize=10)
     handles = legend_handles()
     ax.legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.9, ncol=2)

@@ -160,6 +160,91 @@ def _track(plan, offset, state: bicycle.EgoState, interval):
     return bicycle.step(state, accel, steer_rate)
 
 
+# Names of the map arrays an episode carries over from its scenario for the metrics.
+_MAP_KEYS = ("lane_centerline", "lane_left", "lane_right", "lane_valid", "lane_speed_limit", "lane_has_speed_limit",
+             "lane_successors", "lane_is_connector", "intersection_polygon", "intersection_valid")
+
+
+def _agents_at(scn, paths, istate, t_log, open_loop, reactive):
+    """The agents' states [B, A, 5] and validity [B, A] at log step ``t_log``: the log itself, or for CLS-R the IDM
+    vehicles where they are alive, pedestrians and statics replayed, and every other agent dropped."""
+    log_st = jax.lax.dynamic_index_in_dim(scn["agent_state"], t_log, axis=2, keepdims=False)
+    log_ok = jax.lax.dynamic_index_in_dim(scn["agent_valid"], t_log, axis=2, keepdims=False)
+    if not reactive:
+        return log_st, log_ok
+    live = paths.is_idm & istate.alive
+    st = jnp.where(live[..., None], jax.vmap(idm.states)(paths, istate), log_st)
+    return st, jnp.where(paths.is_idm, live, log_ok & open_loop)
+
+
+def _initial_history(scn, paths, open_loop, current, time_len, reactive):
+    """The agents' logged history [B, A, time_len, 5] up to the first simulated step and its validity; for CLS-R only
+    the agents it keeps (IDM vehicles, pedestrians, statics) are valid."""
+    hist = jax.lax.dynamic_slice_in_dim(scn["agent_state"], current - time_len + 1, time_len, axis=2)
+    hvalid = jax.lax.dynamic_slice_in_dim(scn["agent_valid"], current - time_len + 1, time_len, axis=2)
+    if reactive:
+        hvalid = hvalid & (paths.is_idm | open_loop)[..., None]
+    return hist, hvalid
+
+
+def _plan_in_world(planner, scn, ego: bicycle.EgoState, hist, hvalid, route_path, t, t_log, *, schedule, rng,
+                   current, data_config):
+    """Observes the scene from the ego at step ``t`` (log step ``t_log``), calls the planner on the whole batch and
+    returns its ego plan as [B, F + 1, 3] scenario-frame rear-axle poses (:func:`_plan_to_world`)."""
+    horizon = data_config.future_len
+    observe = jax.vmap(functools.partial(observation.observe, data_config=data_config),
+                       in_axes=(0, 0, 0, 0, 0, None))
+    cur = jax.vmap(observation.ego_current_state)(ego.speed, ego.accel, ego.steering, ego.yaw_rate)
+    obs = observe(scn, hist, hvalid, ego.pose, cur, t_log)
+    log = jax.vmap(_log_future, in_axes=(0, 0, None, None))
+    obs["log_future"] = log(scn, ego.pose, t_log - 1, horizon + 1)
+    # Unused by a planner that does not read them, so XLA drops them from the program.
+    obs["log_poses"] = log(scn, ego.pose, current - 1, scn["ego_state"].shape[1] - current + 2 * horizon)
+    obs["route_path"] = jax.vmap(_path_in_frame)(route_path, ego.pose)
+    traj = planner(obs, schedule[t], jax.random.fold_in(rng, t))
+    to_world = jax.vmap(functools.partial(_plan_to_world, horizon=horizon))
+    return to_world(traj[:, 0], ego.pose)
+
+
+def _record(ego: bicycle.EgoState, lat, agents, agents_ok) -> dict:
+    """One step's metric sample, taken before the update: the ego's pose, speed and accelerations (``lat``: the
+    lateral one, known only at the first step), and the agents seen at that step."""
+    lon = ego.center_accel_lon()
+    return {
+        "ego_pose": ego.pose, "ego_speed": ego.speed, "ego_accel_lon": lon, "ego_accel_lat": lat,
+        "ego_accel_rear": jnp.hypot(ego.accel, lat), "agent_state": agents, "agent_valid": agents_ok,
+    }
+
+
+def _idm_step(scn, paths, istate, ego: bicycle.EgoState, t_log, open_loop):
+    """Advances the IDM agents by one step; they see the ego at this step (before its update), the logged agents of
+    the next step and the logged ego."""
+    nxt, nxt_ok = _agents_at(scn, paths, istate, t_log + 1, open_loop, True)
+    centre = geometry.ego_center(ego.pose)
+    ego_size = jnp.array([geometry.EGO_WIDTH, geometry.EGO_LENGTH])
+    logged = jax.lax.dynamic_index_in_dim(scn["ego_state"], t_log, axis=1, keepdims=False)
+    return jax.vmap(idm.step, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0, 0))(
+        paths, istate, scn["agent_size"], centre, ego.speed, ego_size, nxt, nxt_ok & open_loop,
+        geometry.ego_center(logged[:, :3]), jnp.hypot(logged[:, 3], logged[:, 4]))
+
+
+def _episodes(rec, scn, *, current, num_steps, reactive) -> dict:
+    """The scan's time-major records as ``sim.metrics`` episodes: batch first, the agents' time axis after the agent
+    axis, with the expert's log, the agents' sizes and types (CLS-R drops the bicycles) and the map."""
+    ep = {k: jnp.moveaxis(v, 0, 1) for k, v in rec.items()}  # [B, T, ...]
+    ep["agent_state"] = jnp.moveaxis(ep["agent_state"], 1, 2)  # [B, A, T, 5]
+    ep["agent_valid"] = jnp.moveaxis(ep["agent_valid"], 1, 2)
+    batch = scn["ego_state"].shape[0]
+    ep["valid"] = jnp.ones((batch, num_steps), bool)
+    ep["expert_pose"] = scn["ego_state"][:, current:current + num_steps + 1, :3]
+    ep["agent_size"] = scn["agent_size"]
+    kind = scn["agent_type"]
+    ep["agent_type"] = jnp.where(reactive & (kind == BICYCLE), -1, kind)
+    for k in _MAP_KEYS:
+        ep[k] = scn[k]
+    return ep
+
+
 def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array, *, data_config, current: int,
             num_steps: int = NUM_STEPS, plan_interval: int = 1, reactive: bool = False) -> dict:
     """Simulates a batch of scenarios (§2, §7) and returns the metric episodes (``sim.metrics`` layout).
@@ -175,87 +260,43 @@ def rollout(planner: Planner, scn: Mapping, schedule: jax.Array, rng: jax.Array,
       plan_interval: call the planner every this many steps (1 = 10 Hz, 5 = every 0.5 s).
       reactive: CLS-R (IDM vehicles, replayed pedestrians / statics, bicycles dropped) instead of CLS-NR.
     """
-    tl = data_config.time_len
     ego0 = bicycle.from_log(scn["ego_state"][:, current - 1:current + 2])
     paths, idm_state = jax.vmap(functools.partial(idm.build_paths, current=current))(scn)
     route_path = jax.vmap(route.route_path)(scn, ego0.pose)
     kind = scn["agent_type"]
     open_loop = (kind == PEDESTRIAN) | (kind == STATIC)
-
-    def agents_at(t_log, istate):
-        log_st = jax.lax.dynamic_index_in_dim(scn["agent_state"], t_log, axis=2, keepdims=False)
-        log_ok = jax.lax.dynamic_index_in_dim(scn["agent_valid"], t_log, axis=2, keepdims=False)
-        if not reactive:
-            return log_st, log_ok
-        live = paths.is_idm & istate.alive
-        st = jnp.where(live[..., None], jax.vmap(idm.states)(paths, istate), log_st)
-        return st, jnp.where(paths.is_idm, live, log_ok & open_loop)
-
-    hist0 = jax.lax.dynamic_slice_in_dim(scn["agent_state"], current - tl + 1, tl, axis=2)
-    hvalid0 = jax.lax.dynamic_slice_in_dim(scn["agent_valid"], current - tl + 1, tl, axis=2)
-    if reactive:
-        hvalid0 = hvalid0 & (paths.is_idm | open_loop)[..., None]
+    hist0, hvalid0 = _initial_history(scn, paths, open_loop, current, data_config.time_len, reactive)
     horizon = data_config.future_len
     if horizon <= tracker.HORIZON:
         raise ValueError(f"the LQR needs plans longer than {tracker.HORIZON} steps, got future_len={horizon}")
     plan0 = jnp.repeat(ego0.pose[:, None], horizon + 1, 1)
     log0 = scn["ego_state"][:, current]
+    # The first sample is the logged state, with its lateral acceleration; the kinematic bicycle's states after it
+    # carry none (as nuPlan's do).
     lat0 = -log0[:, 5] * jnp.sin(log0[:, 2]) + log0[:, 6] * jnp.cos(log0[:, 2])
-    observe = jax.vmap(functools.partial(observation.observe, data_config=data_config),
-                       in_axes=(0, 0, 0, 0, 0, None))
+    plan_at = functools.partial(_plan_in_world, planner, scn, schedule=schedule, rng=rng, current=current,
+                                data_config=data_config)
 
     def body(carry, t):
         ego, istate, hist, hvalid, plan, plan_t = carry
         t_log = current + t
-        agents, agents_ok = agents_at(t_log, istate)
+        agents, agents_ok = _agents_at(scn, paths, istate, t_log, open_loop, reactive)
         hist = jnp.concatenate([hist[:, :, 1:], agents[:, :, None]], 2)
         hvalid = jnp.concatenate([hvalid[:, :, 1:], agents_ok[:, :, None]], 2)
-
-        def replan(_):
-            cur = jax.vmap(observation.ego_current_state)(ego.speed, ego.accel, ego.steering, ego.yaw_rate)
-            obs = observe(scn, hist, hvalid, ego.pose, cur, t_log)
-            log = jax.vmap(_log_future, in_axes=(0, 0, None, None))
-            obs["log_future"] = log(scn, ego.pose, t_log - 1, horizon + 1)
-            # Unused by a planner that does not read them, so XLA drops them from the program.
-            obs["log_poses"] = log(scn, ego.pose, current - 1, scn["ego_state"].shape[1] - current + 2 * horizon)
-            obs["route_path"] = jax.vmap(_path_in_frame)(route_path, ego.pose)
-            traj = planner(obs, schedule[t], jax.random.fold_in(rng, t))
-            to_world = jax.vmap(functools.partial(_plan_to_world, horizon=horizon))
-            return to_world(traj[:, 0], ego.pose), t
-
-        plan, plan_t = jax.lax.cond(t % plan_interval == 0, replan, lambda _: (plan, plan_t), None)
-        lat = jnp.where(t == 0, lat0, 0.0)
-        lon = ego.center_accel_lon()
-        record = {
-            "ego_pose": ego.pose, "ego_speed": ego.speed, "ego_accel_lon": lon, "ego_accel_lat": lat,
-            "ego_accel_rear": jnp.hypot(ego.accel, lat), "agent_state": agents, "agent_valid": agents_ok,
-        }
+        # Between planning steps the plan and its start step stay in the carry.
+        plan, plan_t = jax.lax.cond(t % plan_interval == 0,
+                                    lambda _: (plan_at(ego, hist, hvalid, route_path, t, t_log), t),
+                                    lambda _: (plan, plan_t), None)
+        record = _record(ego, jnp.where(t == 0, lat0, 0.0), agents, agents_ok)
         new_ego = jax.vmap(functools.partial(_track, interval=plan_interval), in_axes=(0, None, 0))(
             plan, t - plan_t, ego)
         if reactive:
-            nxt, nxt_ok = agents_at(t_log + 1, istate)
-            centre = geometry.ego_center(ego.pose)
-            ego_size = jnp.array([geometry.EGO_WIDTH, geometry.EGO_LENGTH])
-            logged = jax.lax.dynamic_index_in_dim(scn["ego_state"], t_log, axis=1, keepdims=False)
-            istate = jax.vmap(idm.step, in_axes=(0, 0, 0, 0, 0, None, 0, 0, 0, 0))(
-                paths, istate, scn["agent_size"], centre, ego.speed, ego_size, nxt, nxt_ok & open_loop,
-                geometry.ego_center(logged[:, :3]), jnp.hypot(logged[:, 3], logged[:, 4]))
+            istate = _idm_step(scn, paths, istate, ego, t_log, open_loop)
         return (new_ego, istate, hist, hvalid, plan, plan_t), record
 
     init = (ego0, idm_state, hist0, hvalid0, plan0, jnp.int32(0))
     _, rec = jax.lax.scan(body, init, jnp.arange(num_steps, dtype=jnp.int32))
-    ep = {k: jnp.moveaxis(v, 0, 1) for k, v in rec.items()}  # [B, T, ...]
-    ep["agent_state"] = jnp.moveaxis(ep["agent_state"], 1, 2)  # [B, A, T, 5]
-    ep["agent_valid"] = jnp.moveaxis(ep["agent_valid"], 1, 2)
-    batch = scn["ego_state"].shape[0]
-    ep["valid"] = jnp.ones((batch, num_steps), bool)
-    ep["expert_pose"] = scn["ego_state"][:, current:current + num_steps + 1, :3]
-    ep["agent_size"] = scn["agent_size"]
-    ep["agent_type"] = jnp.where(reactive & (kind == BICYCLE), -1, kind)
-    for k in ("lane_centerline", "lane_left", "lane_right", "lane_valid", "lane_speed_limit", "lane_has_speed_limit",
-              "lane_successors", "lane_is_connector", "intersection_polygon", "intersection_valid"):
-        ep[k] = scn[k]
-    return ep
+    return _episodes(rec, scn, current=current, num_steps=num_steps, reactive=reactive)
 
 
 def make_rollout(planner: Planner, *, data_config, current: int, num_steps: int = NUM_STEPS, plan_interval: int = 1,
