@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -131,6 +132,8 @@ def sample(
         x0 [B, P, 1 + T, D] (index 0 = current_states exactly); with return_trajectory, (x0, {'x_in': [N + 1, B, P,
         1 + T, D] network inputs, 'x0_pred': same shape network outputs, 't': [N + 1] evaluation times}).
     """
+    chex.assert_rank(x_T, 4)
+    chex.assert_shape(current_states, (*x_T.shape[:2], x_T.shape[3]))
     grid = time_grid(sde, num_steps, t_T, t_0)
     t_eval = jnp.concatenate([grid[:-1], jnp.full((1,), t_0, jnp.float32)])
     a, b, c = _solver_coefficients(sde, grid)

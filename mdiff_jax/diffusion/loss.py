@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -190,8 +191,11 @@ def diffusion_loss(
     Returns:
         (loss, {'ego_loss', 'neighbor_loss'}) scalars.
     """
+    chex.assert_shape(neighbor_future_mask, (all_gt.shape[0], all_gt.shape[1] - 1, all_gt.shape[2] - 1))
+    chex.assert_shape(t, (all_gt.shape[0],))
     x_t = q_sample(sde, all_gt, t, z)
     x0_hat = denoise_fn(x_t, t)
+    chex.assert_equal_shape([x0_hat, all_gt])
     ego_loss, neighbor_loss = reduce_losses(per_step_error(x0_hat, all_gt), neighbor_future_mask, ego_weights)
     loss = neighbor_loss + alpha_planning_loss * ego_loss
     return loss, {"ego_loss": ego_loss, "neighbor_loss": neighbor_loss}

@@ -25,11 +25,12 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from matplotlib.lines import Line2D
 
 from mdiff_jax.config_cache import by_config
 from mdiff_jax.data.scene import INPUT_KEYS, SCENE_KEYS
 from mdiff_jax.eval import plot_scene
-from mdiff_jax.eval.plot_scene import plt  # matplotlib with the file-only backend selected
+from mdiff_jax.eval.plot_scene import new_figure
 from mdiff_jax.model import network
 from mdiff_jax.planner import plan_all_strategies
 from mdiff_jax.rl import rewards
@@ -128,13 +129,12 @@ def draw_strategies(scene: Mapping[str, np.ndarray], plans: Mapping[str, np.ndar
 
 def save_strategies_plot(scene, plans, path, radius: float | None = None, title: str | None = None) -> None:
     """Draws :func:`draw_strategies` and writes the image (format by suffix)."""
-    fig, ax = plt.subplots(figsize=(11, 7), dpi=110)
+    fig, ax = new_figure(figsize=(11, 7), dpi=110)
     draw_strategies(scene, plans, ax=ax, radius=radius, title=title)
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     fig.set_size_inches(11, float(np.clip(9.0 * (y1 - y0) / (x1 - x0) + 1.3, 4.5, 11.0)))
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -190,7 +190,7 @@ def save_profiles_plot(result: Mapping[str, Mapping[str, np.ndarray]], path, dt:
       dt: waypoint spacing (s).
       title: default ``"Speed and acceleration profiles (N scenes)"``.
     """
-    fig, (ax_v, ax_a) = plt.subplots(2, 1, figsize=(8, 6.5), dpi=110, sharex=True)
+    fig, (ax_v, ax_a) = new_figure(2, 1, figsize=(8, 6.5), dpi=110, sharex=True)
     count = next(iter(result.values()))["speed"].shape[0]
     for k, (name, d) in enumerate(result.items()):
         expert = name == EXPERT
@@ -216,7 +216,6 @@ def save_profiles_plot(result: Mapping[str, Mapping[str, np.ndarray]], path, dt:
     ax_v.set_title(title or f"Speed and acceleration profiles ({scenes}{suffix})", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -237,7 +236,7 @@ def save_tradeoff_plot(curves: Mapping[str, Mapping[str, Mapping[str, float]]], 
       title: default ``"Reward design trade-off"``.
       legend: the legend's title.
     """
-    fig, ax = plt.subplots(figsize=(7, 5), dpi=110)
+    fig, ax = new_figure(figsize=(7, 5), dpi=110)
     for k, (design, points) in enumerate(curves.items()):
         epochs = sorted(points, key=int)
         shift = np.array([points[e]["avg_speed"] - points[epochs[0]]["avg_speed"] for e in epochs])
@@ -255,7 +254,6 @@ def save_tradeoff_plot(curves: Mapping[str, Mapping[str, Mapping[str, float]]], 
     ax.set_title(title or "Reward design trade-off", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -327,8 +325,8 @@ def draw_rollout_frame(scene: Mapping[str, np.ndarray], episode: Mapping[str, np
 
 def _rollout_legend(fig, ncol: int | None = None) -> None:
     handles = plot_scene.legend_handles(("vehicle", "pedestrian", "bicycle", "ego", "route lanes"))
-    handles += [plt.Line2D([], [], color=plot_scene.EGO_COLOR, lw=2, label="driven path"),
-                plt.Line2D([], [], color=EXPERT_COLOR, lw=1, ls="--", label="expert (log)")]
+    handles += [Line2D([], [], color=plot_scene.EGO_COLOR, lw=2, label="driven path"),
+                Line2D([], [], color=EXPERT_COLOR, lw=1, ls="--", label="expert (log)")]
     fig.legend(handles=handles, loc="lower center", ncol=ncol or len(handles), fontsize=7, framealpha=0.9)
 
 
@@ -337,7 +335,7 @@ def save_rollout_filmstrip(scene, episode, path, frames: int = 6, radius: float 
     steps = frame_steps(len(episode["ego_pose"]), frames)
     cols = len(steps) if len(steps) <= 4 else int(np.ceil(len(steps) / 2))
     rows = int(np.ceil(len(steps) / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.5 * rows + 0.9), dpi=110, squeeze=False)
+    fig, axes = new_figure(rows, cols, figsize=(3.2 * cols, 3.5 * rows + 0.9), dpi=110, squeeze=False)
     for ax, step in zip(axes.flat, steps):
         draw_rollout_frame(scene, episode, step, ax, radius=radius)
     for ax in list(axes.flat)[len(steps):]:
@@ -346,7 +344,6 @@ def save_rollout_filmstrip(scene, episode, path, frames: int = 6, radius: float 
     _rollout_legend(fig)
     fig.tight_layout(rect=(0, 0.06, 1, 0.97))
     fig.savefig(path)
-    plt.close(fig)
 
 
 def _episode_map(episode: Mapping[str, np.ndarray]) -> dict:
@@ -367,7 +364,7 @@ def save_worst_rollouts(worst: Mapping[str, list], names, per_scenario_gates: Ma
 
     rows = [(name, entries) for name, entries in worst.items() if entries]
     cols = max((len(entries) for _, entries in rows), default=1)
-    fig, axes = plt.subplots(max(len(rows), 1), cols, figsize=(3.3 * cols, 3.5 * max(len(rows), 1) + 0.6), dpi=100,
+    fig, axes = new_figure(max(len(rows), 1), cols, figsize=(3.3 * cols, 3.5 * max(len(rows), 1) + 0.6), dpi=100,
                              squeeze=False)
     for r, (name, entries) in enumerate(rows):
         for c, (score, index, episode) in enumerate(entries):
@@ -380,7 +377,6 @@ def save_worst_rollouts(worst: Mapping[str, list], names, per_scenario_gates: Ma
     _rollout_legend(fig, ncol=4)
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path)
-    plt.close(fig)
 
 
 def gif_writer_available() -> bool:
@@ -406,7 +402,7 @@ def save_rollout_gif(scene, episode, path, stride: int = 2, radius: float = 35.0
     if not gif_writer_available():
         raise _no_gif_writer(path)
     steps = list(range(0, len(episode["ego_pose"]), max(1, stride)))
-    fig, ax = plt.subplots(figsize=(6, 6.4), dpi=80)
+    fig, ax = new_figure(figsize=(6, 6.4), dpi=80)
 
     def draw(step):
         ax.clear()
@@ -418,7 +414,6 @@ def save_rollout_gif(scene, episode, path, stride: int = 2, radius: float = 35.0
     fig.subplots_adjust(left=0.1, right=0.97, top=0.9, bottom=0.14)
     movie = animation.FuncAnimation(fig, draw, frames=steps, blit=False)
     movie.save(path, writer=animation.PillowWriter(fps=max(1, round(10 / max(1, stride)))))
-    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------------------------------------------

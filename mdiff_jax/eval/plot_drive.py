@@ -4,13 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # files only; no display needed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from mdiff_jax.intent import script  # noqa: E402
+from mdiff_jax.eval.plot_scene import new_figure
+from mdiff_jax.intent import script
 
 STRATEGY_COLORS = {"base": "#607d8b", "aggressive": "#d62728", "conservative": "#1f77b4", "comfortable": "#2ca02c"}
 
@@ -46,7 +43,7 @@ def save_speed_plot(episode: Mapping, strategies: Sequence[str], decisions: Sequ
         caption = caption[:8] + [f"\u2026 and {len(caption) - 8} more (decisions.json)"]
     caption_in = 0.14 * len(caption)  # inches of text under the axes
     height = 4.0 + caption_in
-    fig, ax = plt.subplots(figsize=(9, height), dpi=110)
+    fig, ax = new_figure(figsize=(9, height), dpi=110)
     # Shaded spans of the head in force.
     starts = [0] + [step for step, _ in script.switches(ids)]
     ends = starts[1:] + [len(ids)]
@@ -79,4 +76,3 @@ def save_speed_plot(episode: Mapping, strategies: Sequence[str], decisions: Sequ
         fig.text(0.01, 0.02, "\n".join(caption), fontsize=7, va="bottom")
     fig.subplots_adjust(bottom=(0.6 + caption_in + 0.1) / height, top=1.0 - 0.4 / height, left=0.08, right=0.98)
     fig.savefig(path)
-    plt.close(fig)

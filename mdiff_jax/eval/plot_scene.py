@@ -4,16 +4,23 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import matplotlib
+import numpy as np
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Polygon
 
-matplotlib.use("Agg")  # files only; no display needed
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
+from mdiff_jax.data.synthetic.drivers import STYLE_NAMES
+from mdiff_jax.data.synthetic.roads import Maneuver, RoadType
+from mdiff_jax.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
 
-from mdiff_jax.data.synthetic.drivers import STYLE_NAMES  # noqa: E402
-from mdiff_jax.data.synthetic.roads import Maneuver, RoadType  # noqa: E402
-from mdiff_jax.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH  # noqa: E402
+
+def new_figure(nrows: int = 1, ncols: int = 1, **kwargs):
+    """``(Figure, axes)`` as ``pyplot.subplots`` returns them, without pyplot: the figure belongs to no GUI backend
+    and no global figure list, so files are written with any backend selected and nothing needs closing."""
+    subplot_keys = {"sharex", "sharey", "squeeze"}
+    fig = Figure(**{k: v for k, v in kwargs.items() if k not in subplot_keys})
+    return fig, fig.subplots(nrows, ncols, **{k: v for k, v in kwargs.items() if k in subplot_keys})
 
 LIGHT_COLORS = ("#2ca02c", "#f2b701", "#d62728", "#9e9e9e")  # green, yellow, red, unknown
 AGENT_COLORS = ("#1f77b4", "#9467bd", "#17becf")  # vehicle, pedestrian, bicycle
@@ -44,7 +51,7 @@ def _lane_polygons(lanes: np.ndarray) -> list[np.ndarray]:
 
 def draw_box(ax, x, y, cos, sin, width, length, color, alpha: float = 0.9, zorder: float = 5, lw: float = 0.5):
     """An oriented box centred at (x, y), filled with ``color`` and outlined in black."""
-    ax.add_patch(plt.Polygon(_box(x, y, cos, sin, width, length), closed=True, facecolor=color, edgecolor="k", lw=lw,
+    ax.add_patch(Polygon(_box(x, y, cos, sin, width, length), closed=True, facecolor=color, edgecolor="k", lw=lw,
                              alpha=alpha, zorder=zorder))
 
 
@@ -62,11 +69,11 @@ def _draw_junction(scene: Mapping[str, np.ndarray], ax) -> None:
     """The intersection area and crosswalks of the ``sim_*`` keys, where present."""
     if "sim_intersection_polygon" in scene and scene["sim_intersection_valid"].any():
         polygon = scene["sim_intersection_polygon"][0][scene["sim_intersection_valid"][0]]
-        ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="#e3e6e8", edgecolor="#b0b7bc", lw=0.6, zorder=0.5))
+        ax.add_patch(Polygon(polygon, closed=True, facecolor="#e3e6e8", edgecolor="#b0b7bc", lw=0.6, zorder=0.5))
     if "sim_crosswalk_polygon" in scene:
         for polygon, ok in zip(scene["sim_crosswalk_polygon"], scene["sim_crosswalk_valid"]):
             if ok:
-                ax.add_patch(plt.Polygon(polygon, closed=True, facecolor="white", edgecolor="#90a4ae", hatch="////",
+                ax.add_patch(Polygon(polygon, closed=True, facecolor="white", edgecolor="#90a4ae", hatch="////",
                                          lw=0.5, zorder=1.5))
 
 
@@ -112,7 +119,7 @@ def legend_handles(names=("vehicle", "pedestrian", "bicycle", "ego", "route lane
         "light red": dict(color=LIGHT_COLORS[2], lw=2),
         "limit km/h": dict(color="#37474f", marker="o", mfc="white", mec="#d62728", lw=0),
     }
-    return [plt.Line2D([], [], label=name, **styles[name]) for name in names]
+    return [Line2D([], [], label=name, **styles[name]) for name in names]
 
 
 def _meta_title(scene: Mapping[str, np.ndarray]) -> str:
@@ -172,7 +179,7 @@ def _draw_static_objects(scene: Mapping[str, np.ndarray], ax) -> None:
     """The static objects' boxes, coloured by type."""
     for row in scene["static_objects"][_valid_rows(scene["static_objects"])]:
         kind = int(np.argmax(row[6:10]))
-        ax.add_patch(plt.Polygon(_box(*row[:6]), closed=True, facecolor=STATIC_COLORS[kind], edgecolor="k", lw=0.4,
+        ax.add_patch(Polygon(_box(*row[:6]), closed=True, facecolor=STATIC_COLORS[kind], edgecolor="k", lw=0.4,
                                  zorder=4))
 
 
@@ -189,7 +196,7 @@ def _draw_neighbours(scene: Mapping[str, np.ndarray], ax) -> None:
         ax.add_collection(LineCollection([track[:, :2]], colors=color, linewidths=2.0, alpha=0.35, zorder=3))
         now = track[-1]
         moving = np.hypot(now[4], now[5]) > 0.2
-        ax.add_patch(plt.Polygon(_box(now[0], now[1], now[2], now[3], now[6], now[7]), closed=True, facecolor=color,
+        ax.add_patch(Polygon(_box(now[0], now[1], now[2], now[3], now[6], now[7]), closed=True, facecolor=color,
                                  edgecolor="k", lw=0.5, alpha=0.9 if moving else 0.55, zorder=5))
         if kind == 1:  # pedestrians are tiny at this scale: mark them
             ax.plot(now[0], now[1], "o", ms=4.5, color=color, mec="k", mew=0.5, zorder=5.6)
@@ -203,7 +210,7 @@ def _draw_ego_and_future(scene: Mapping[str, np.ndarray], ax) -> None:
     ego_future = scene["ego_agent_future"]
     times = np.arange(1, len(ego_future) + 1) * 0.1
     points = ax.scatter(ego_future[:, 0], ego_future[:, 1], c=times, cmap="plasma", s=6, zorder=8)
-    plt.colorbar(points, ax=ax, fraction=0.035, pad=0.02, label="expert future time (s)")
+    ax.figure.colorbar(points, ax=ax, fraction=0.035, pad=0.02, label="expert future time (s)")
     width, length = scene.get("sim_ego_size", (EGO_WIDTH, EGO_LENGTH))  # scenes without sim_ keys: nuPlan's ego
     offset = float(scene.get("sim_ego_rear_axle_to_center", EGO_REAR_AXLE_TO_CENTER))
     draw_ego(ax, width=width, length=length, rear_axle_to_center=offset)
@@ -239,7 +246,7 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
       title: figure title (default: road type, manoeuvre, style and speed from the ``meta_*`` keys).
     """
     if ax is None:
-        _, ax = plt.subplots(figsize=(11, 7), dpi=110)
+        _, ax = new_figure(figsize=(11, 7), dpi=110)
     ax.set_facecolor("#fafafa")
     lanes = scene["lanes"][_valid_rows(scene["lanes"][..., :8])]
     _draw_lanes(scene, ax, lanes)
@@ -256,10 +263,9 @@ def draw_scene(scene: Mapping[str, np.ndarray], ax=None, radius: float = 60.0, t
 
 def save_scene_plot(scene: Mapping[str, np.ndarray], path, radius: float = 60.0, title: str | None = None) -> None:
     """Draws a scene and writes it as an image file (format from the suffix)."""
-    fig, ax = plt.subplots(figsize=(11, 7), dpi=110)
+    fig, ax = new_figure(figsize=(11, 7), dpi=110)
     draw_scene(scene, ax=ax, radius=radius, title=title)
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     fig.set_size_inches(11, float(np.clip(9.0 * (y1 - y0) / (x1 - x0) + 1.3, 4.5, 11.0)))  # fit the view's aspect
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)

@@ -32,6 +32,7 @@ import functools
 import math
 from typing import Any, Callable, Mapping, Optional, Union
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -485,6 +486,10 @@ def encode(
         :class:`EncoderOutput`, or ``(EncoderOutput, intermediates)``.
     """
     inputs = [jnp.asarray(scene[k]) for k in SCENE_KEYS[1:6]]
+    # The encoder's input contract, checked at trace time: agents [B, N, time, 11], statics [B, S, 10], lanes
+    # [B, L, points, 12] and their speed limits [B, L, 1] twice, one batch size for all.
+    chex.assert_rank(inputs, [4, 3, 4, 3, 3])
+    chex.assert_equal_shape_prefix(inputs + [jnp.asarray(scene["ego_current_state"])], 1)
     module = build_encoder(config)
     variables = {"params": params["encoder"]}
     rngs = _dropout_rngs(config, train, rng)
@@ -636,6 +641,7 @@ def trunk_forward(
         :class:`TrunkOutput`, or ``(TrunkOutput, intermediates)``.
     """
     cond, rng = _as_condition(params, config, cond, train, rng)
+    chex.assert_shape(x_t, (None, None, int(config.data.future_len) + 1, 4))
     batch, agents = x_t.shape[:2]
     t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), (batch,))
     trunk = build_trunk(config)

@@ -56,6 +56,7 @@ import functools
 import time
 from typing import Any, Callable, Mapping, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import optax
@@ -92,6 +93,8 @@ def group_advantages(rewards_: Array, eps: float, clip: float, degenerate_std: f
     Returns:
         (A [G, ...], degenerate [...] bool). Never NaN for finite rewards.
     """
+    chex.assert_rank(rewards_, {2, 3})
+    chex.assert_type(rewards_, float)
     mean = jnp.mean(rewards_, axis=0)
     std = jnp.std(rewards_, axis=0)
     degenerate = std <= degenerate_std * (1.0 + jnp.abs(mean))

@@ -90,6 +90,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable, Mapping, NamedTuple
 
+import chex
 import jax.numpy as jnp
 
 from mdiff_jax.constants import DT, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
@@ -422,6 +423,7 @@ def evaluate_terms(plan: Array, scene: Mapping[str, Array], names, settings: Rew
     Returns:
         {name: MetricResult(value, valid)} with scalar entries.
     """
+    chex.assert_shape(plan, (None, 4))
     out = {}
     for name in validate_weights({n: 1.0 for n in names}):
         term = TERMS[name]

@@ -73,9 +73,9 @@ def markdown(curve: dict) -> str:
 
 
 def save_figure(curve: dict, path, title: str = "") -> None:
-    from mdiff_jax.eval.plot_scene import plt  # matplotlib with the file-only backend
+    from mdiff_jax.eval.plot_scene import new_figure
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    fig, ax = new_figure(figsize=(6, 4), dpi=110)
     minutes = [p["minutes"] for p in curve["points"]]
     ax.plot(minutes, [p["score"] for p in curve["points"]], "o-", color="#d62728", label="model (base head)")
     for (name, row), style in zip(curve["baselines"].items(), (":", "--", "-.")):
@@ -88,4 +88,3 @@ def save_figure(curve: dict, path, title: str = "") -> None:
     ax.set_title(title or f"{curve['num_scenarios']} scenarios", fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
