@@ -210,7 +210,10 @@ def test_dpm_solver_replays_reference_sampler():
     x0, traj = run(x_T, current)
     np.testing.assert_allclose(traj["t"], ref["nfe_t"][:, 0], atol=1e-7)
     x_in = ref["nfe_x_in"].reshape(11, 2, 11, 81, 4)
-    for k in range(11):  # measured <= 7.2e-7 (the brief allows 1e-4)
+    # The inputs reach |x| = 3.44, where a float32 ulp is 2.4e-7: 1e-5 is 40 ulp, room for the few ulp by which
+    # XLA's and torch's roundings of each three-term update differ, accumulated over 10 updates (the worst input is
+    # 3 ulp off). First-order steps (the 2M correction dropped) move them by 5e-2.
+    for k in range(11):
         np.testing.assert_allclose(traj["x_in"][k], x_in[k], atol=1e-5, err_msg=f"NFE {k}")
     np.testing.assert_allclose(x0, ref["x0_final_normalized"].reshape(2, 11, 81, 4), atol=1e-5)
     prediction = np.asarray(x0[:, :, 1:]) * np.array([20, 20, 1, 1], np.float32) + np.array([10, 0, 0, 0], np.float32)
@@ -275,8 +278,12 @@ def test_dpm_solver_gaussian_toy_mean():
     x_T, current = _toy_inputs(4000)
     x0 = jax.jit(lambda x, c: dpm_solver.sample(toy_denoise, x, c, SDE, 10))(x_T, current)
     future = np.asarray(x0[:, :, 1:]).reshape(-1, 2)
+    # Sampling: 8000 draws a channel give the mean a standard error of S / 89 (0.007 for S = 0.6) and the std a
+    # relative one of 1 / sqrt(2 x 8000) = 0.8 %. Discretisation: 10 steps of h = 1.2 in log-SNR are too long for the
+    # asymptotic rate; against the exact flow (next test) the worst sample is off by 0.12 S, and the std, a slope of
+    # the sampler's affine map, by under a tenth.
     np.testing.assert_allclose(future.mean(0), TOY_M, atol=0.03)
-    np.testing.assert_allclose(future.std(0), TOY_S, rtol=0.1)  # measured +3 % / +4.5 % (10 second-order steps)
+    np.testing.assert_allclose(future.std(0), TOY_S, rtol=0.1)
     # Differentiable end to end (family-B GRPO backpropagates through the sampler); the toy is affine in the shift.
     def mean_of(shift):
         out = dpm_solver.sample(lambda x, t: toy_denoise(x, t) + shift, x_T[:64], current[:64], SDE, 10)
@@ -284,6 +291,38 @@ def test_dpm_solver_gaussian_toy_mean():
 
     finite_difference = (mean_of(0.1) - mean_of(-0.1)) / 0.2
     np.testing.assert_allclose(jax.jit(jax.grad(mean_of))(0.0), finite_difference, rtol=1e-3)
+
+
+def _exact_flow(x_T, t_end, t_T=1.0):
+    """The probability-flow ODE of the Gaussian toy, solved exactly from t_T, then denoised at t_end (float64).
+
+    For x0 ~ N(m, s^2) the marginal at t is N(alpha m, alpha^2 s^2 + sigma^2) and the flow keeps each sample's
+    standard score z = (x_t - alpha m) / sqrt(alpha^2 s^2 + sigma^2); the sampler's last step returns the posterior
+    mean at t_end, m + alpha s^2 / (alpha^2 s^2 + sigma^2) (x - alpha m), i.e. m + alpha s^2 z / sqrt(...)."""
+    m, s = TOY_M.astype(np.float64), TOY_S.astype(np.float64)
+    a_T, s_T = _np_alpha_sigma([t_T])
+    a_e, s_e = _np_alpha_sigma([t_end])
+    z = (np.asarray(x_T, np.float64) - a_T * m) / np.sqrt(a_T**2 * s**2 + s_T**2)
+    return m + a_e * s**2 / np.sqrt(a_e**2 * s**2 + s_e**2) * z
+
+
+def test_dpm_solver_converges_to_the_exact_flow_at_second_order():
+    """DPM-Solver++ 2M is a second-order method: halving the log-SNR step divides its global error by about 4 (a
+    first-order one, DDIM or the 2M correction dropped, by 2: measured 1.9 at these step counts). Against the exact
+    flow map of the toy on the same noise, so no sampling error enters; from 20 steps on the steps are short enough
+    for the asymptotic rate (3.7 and 3.9 here), and a ratio above 3 rules out first order with room either side.
+    Catches the correction term dropped or weighted other than 0.5 / r_k (any other weight leaves first order), or
+    a final denoise at another time than t_0."""
+    x_T, current = _toy_inputs(256)
+    errors = []
+    for n in (20, 40, 80):
+        x0, trace = jax.jit(lambda x, c, n=n: dpm_solver.sample(toy_denoise, x, c, SDE, n, return_trajectory=True))(
+            x_T, current)
+        assert float(trace["t"][-1]) == pytest.approx(1e-3, rel=1e-6)  # the final denoise at t_0
+        exact = _exact_flow(x_T[:, :, 1:], 1e-3)
+        errors.append(float(np.abs(np.asarray(x0[:, :, 1:], np.float64) - exact).max()))
+    assert errors[0] / errors[1] > 3.0 and errors[1] / errors[2] > 3.0, errors
+    assert errors[2] < 5e-3, errors  # and converging to the exact flow, not to some other limit
 
 
 # ---------------------------------------------------------------- stochastic sampler

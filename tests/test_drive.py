@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mdiff_jax import intent
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.intent import script
 from mdiff_jax.intent.decision import Decision
@@ -168,8 +169,14 @@ def test_scripted_drive_switches_heads_at_the_said_times(tmp_path, scene_file):
         "Take me to the station.", "I'm late for my train, hurry up!", "Whoa, the road is icy here.", "Thanks."]
     assert [d["strategy"] for d in log["decisions"]] == ["base", "aggressive", "conservative", "conservative"]
     assert [d["step"] for d in log["decisions"]] == [2, 10, 21, 25]
+    # Each logged decision is the keyword backend's for that utterance with the earlier ones as history: the program
+    # records what was decided, not a default or the previous turn's confidence.
+    history = []
     for entry in log["decisions"]:
-        assert entry["backend"] == "keyword" and entry["rationale"] and 0.0 <= entry["confidence"] <= 1.0
+        expected = intent.parse(entry["utterance"], history, backend="keyword", strategies=DEFAULT_STRATEGIES)
+        history.append(entry["utterance"])
+        assert entry["backend"] == "keyword" and entry["rationale"] == expected.rationale
+        assert entry["confidence"] == pytest.approx(expected.confidence, abs=1e-6)
     ids = log["steps"]["strategy_id"]
     assert ids == [0] * 10 + [1] * 11 + [2] * 9  # the heads switch at steps 10 and 21
     assert [s["step"] for s in log["switches"]] == [10, 21]

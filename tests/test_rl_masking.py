@@ -210,6 +210,10 @@ def test_gradient_wrt_head_only_skips_backbone_parameter_gradients(params):
 
     head = params["decoder"]["heads"][STRATEGY]
     head_only, both = flops(jax.grad(loss)), flops(jax.grad(loss, argnums=(0, 1)))
-    assert head_only < 0.8 * both  # measured: 0.59 (trunk weight gradients ~ 1.2 forward passes of the chain)
+    # A head-only gradient that still built the trunk's weight gradients (the failure this catches) gives 1.0: the
+    # lowered program is counted before any dead-code elimination. Done right it saves the trunk's dW = x^T g
+    # products, one per trunk matmul, as many FLOPs as the trunk's forward pass (0.59 here); 0.8 lies between and
+    # leaves room for configurations whose heads weigh more.
+    assert head_only < 0.8 * both
     # The head-only gradient tree has exactly the head's structure: nothing else is differentiated.
     assert jax.tree.structure(jax.eval_shape(jax.grad(loss), head, rest)) == jax.tree.structure(head)
