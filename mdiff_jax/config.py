@@ -96,3 +96,13 @@ def get_base_config() -> ml_collections.ConfigDict:
     c.model = model_config()
     c.diffusion = diffusion_config()
     return c
+
+
+def static_view(config, *blocks: str) -> ml_collections.FrozenConfigDict:
+    """The top-level ``blocks`` of ``config`` as a hashable ``FrozenConfigDict``, for a ``jax.jit`` static argument.
+
+    jit then keys its own cache on the contents: a function rebuilt from an equal config (a run resumed, a head
+    evaluated before and after training) reuses its compiled program, and fields outside ``blocks`` (the training
+    schedule, the evaluation sizes) never cause a recompilation.
+    """
+    return ml_collections.FrozenConfigDict({name: config[name] for name in blocks if name in config})

@@ -135,35 +135,39 @@ def test_progress_line_shows_rate_and_eta():
     assert format_duration(3725) == "1h02m05s" and format_duration(65) == "1m05s"
 
 
-def test_by_config_reuses_the_built_function_for_equal_contents(monkeypatch):
-    import ml_collections
+def test_an_equal_config_view_reuses_the_compiled_program():
+    """``static_view`` keys jit's own cache on the contents of the blocks a function reads: a planner called with a
+    fresh config that differs only in the training schedule runs the program already compiled, one that differs in
+    the model compiles another, and a view is hashable and equal exactly when those blocks are."""
+    import sys
+    from pathlib import Path
 
-    from mdiff_jax import config_cache
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from configs import micro
 
-    built = []
+    from experiments.benchmark import dense_scene
+    from mdiff_jax.config import static_view
+    from mdiff_jax.eval import figures
+    from mdiff_jax.model import network
 
-    @config_cache.by_config("train")
-    def build(config, strategy):
-        built.append((config.model.width, strategy))
-        return object()
+    def config(steps=1, temperature=0.5):
+        c = micro.get_config()
+        c.train.num_steps, c.diffusion.temperature = steps, temperature
+        return c
 
-    def config(width=8, steps=10):
-        return ml_collections.ConfigDict({"model": {"width": width}, "train": {"num_steps": steps}})
+    assert static_view(config(), "model", "diffusion") == static_view(config(steps=40), "model", "diffusion")
+    assert hash(static_view(config(), "model")) == hash(static_view(config(steps=40), "model"))
+    assert static_view(config(), "diffusion") != static_view(config(temperature=0.0), "diffusion")
+    params = network.random_params(config())
+    scenes = dense_scene(config(), 1)
+    compiled = figures._plan_all_strategies._cache_size()
+    first = figures.plan_strategies(config(), params, scenes)
+    again = figures.plan_strategies(config(steps=40), params, scenes)
+    assert figures._plan_all_strategies._cache_size() == compiled + 1
+    assert all(np.array_equal(first[k], again[k]) for k in first)
+    figures.plan_strategies(config(temperature=0.0), params, scenes)
+    assert figures._plan_all_strategies._cache_size() == compiled + 2
 
-    first = build(config(), "aggressive")
-    assert build(config(steps=40), "aggressive") is first  # a fresh, equal config; the ignored field differs
-    assert build(config(width=16), "aggressive") is not first
-    assert build(config(), "conservative") is not first
-    assert built == [(8, "aggressive"), (16, "aggressive"), (8, "conservative")]
-    with_kwargs = config_cache.by_config()(lambda config, *, steps: object())
-    assert with_kwargs(config(), steps=3) is with_kwargs(config(), steps=3) is not with_kwargs(config(), steps=4)
-    monkeypatch.setattr(config_cache, "MAX_ENTRIES", 2)
-    build(config(width=32), "aggressive")  # keeps the two most recently used: (8, conservative), (32, aggressive)
-    assert len(build.cache) == 2 and len(built) == 4
-    build(config(), "conservative")
-    assert len(built) == 4
-    build(config(width=16), "aggressive")
-    assert built[-1] == (16, "aggressive") and len(built) == 5
 
 
 def test_workdir_check_accepts_fields_added_since_and_refuses_changed_ones(tmp_path):

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mdiff_jax.config_cache import by_config
+from mdiff_jax.config import static_view
 from mdiff_jax.eval import failures
 from mdiff_jax.sim import metrics, pdm, rollout, scenario
 
@@ -63,18 +63,22 @@ def resolve_num_steps(scenarios, steps: int | None = None) -> int:
     return num_steps
 
 
-@by_config()
+@functools.partial(jax.jit, static_argnames=("config", "current", "num_steps", "plan_interval", "reactive"))
+def _jitted_model_rollout(params, scn, schedule, rng, *, config, current: int, num_steps: int, plan_interval: int,
+                          reactive: bool):
+    return rollout.rollout(rollout.model_planner(params, config), scn, schedule, rng, data_config=config.data,
+                           current=current, num_steps=num_steps, plan_interval=plan_interval, reactive=reactive)
+
+
 def model_rollout(config, *, current: int, num_steps: int, plan_interval: int, reactive: bool):
     """The model's jitted rollout ``fn(params, scn, schedule, rng) -> episodes``.
 
     The parameters are an argument (not constants of the program), so one compilation serves every head (the
-    strategy id is traced) and every parameter tree of ``config``'s model: cached per config contents and settings.
+    strategy id is traced) and every parameter tree of ``config``'s model; jit keys it on the config's model,
+    data and diffusion blocks and the settings.
     """
-    def fn(params, scn, schedule, rng):
-        return rollout.rollout(rollout.model_planner(params, config), scn, schedule, rng, data_config=config.data,
-                               current=current, num_steps=num_steps, plan_interval=plan_interval, reactive=reactive)
-
-    return jax.jit(fn)
+    return functools.partial(_jitted_model_rollout, config=static_view(config, "data", "model", "diffusion"),
+                             current=current, num_steps=num_steps, plan_interval=plan_interval, reactive=reactive)
 
 
 EPISODE_FIGURE_KEYS = ("ego_pose", "ego_speed", "ego_accel_lon", "ego_accel_lat", "ego_accel_rear", "valid",

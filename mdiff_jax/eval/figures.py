@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from matplotlib.lines import Line2D
 
-from mdiff_jax.config_cache import by_config
+from mdiff_jax.config import static_view
 from mdiff_jax.data.scene import INPUT_KEYS, SCENE_KEYS
 from mdiff_jax.eval import plot_scene
 from mdiff_jax.eval.plot_scene import new_figure
@@ -64,10 +64,8 @@ def load_scene_file(path, config) -> dict:
     return load_scene(path, config.data, extra_prefixes=("sim_", "meta_"))
 
 
-@by_config()
-def _all_heads_fn(config):
-    """The jitted ``plan_all_strategies`` of a config (one compilation per config contents and batch shape)."""
-    return jax.jit(functools.partial(plan_all_strategies, config=config))
+# One compilation per model config and batch shape (``config`` a :func:`mdiff_jax.config.static_view`).
+_plan_all_strategies = jax.jit(plan_all_strategies, static_argnames="config")
 
 
 def plan_strategies(config, params, scenes: Mapping[str, np.ndarray], seed: int = 0) -> dict[str, np.ndarray]:
@@ -76,7 +74,8 @@ def plan_strategies(config, params, scenes: Mapping[str, np.ndarray], seed: int 
     All heads share one encoding and one initial noise (``key(seed)``), so they differ by their head only.
     """
     batch = {k: jnp.asarray(scenes[k]) for k in INPUT_KEYS}
-    plans = _all_heads_fn(config)(params, batch, jax.random.key(seed))  # [K, B, P, F, 4]
+    plans = _plan_all_strategies(params, batch, jax.random.key(seed),
+                                 config=static_view(config, "data", "model", "diffusion"))  # [K, B, P, F, 4]
     ego = np.asarray(jax.device_get(plans[:, :, 0]))
     return {name: ego[k] for k, name in enumerate(network.strategy_names(config))}
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from mdiff_jax.config_cache import by_config
+from mdiff_jax.config import static_view
 from mdiff_jax.data.loader import SceneDataset, read_batch
 from mdiff_jax.eval.open_loop import TABLE1_COLUMNS, expert_trajectory, trajectory_statistics
 from mdiff_jax.model import network
@@ -35,9 +35,13 @@ from mdiff_jax.rl import grpo, rewards
 STYLE_COLUMNS = ("reward",) + TABLE1_COLUMNS + ("following_distance", "following_distance_valid")
 
 
-@by_config("train", "eval", "strategy")
-def _scene_metrics(config, strategy: str):
-    """``metrics(params, scene, rng) -> {column: [B]}`` for one head, jitted (one per config contents)."""
+# The blocks a head's evaluation reads: configs differing elsewhere share its compiled programs.
+EVAL_CONFIG_BLOCKS = ("data", "model", "diffusion", "grpo")
+
+
+@functools.partial(jax.jit, static_argnames=("config", "strategy"))
+def _scene_metrics(params, scene, rng, *, config, strategy: str):
+    """{column: [B]} of one head's plans (``config`` a :func:`mdiff_jax.config.static_view`)."""
     reward_fn = rewards.make_reward_fn(config.grpo.rewards, strategy)
     settings = rewards.RewardSettings.from_config(config.grpo.rewards)
     strategy_id = network.strategy_index(config, strategy)
@@ -52,28 +56,21 @@ def _scene_metrics(config, strategy: str):
         row.update({f"reward/{name}": term.value for name, term in terms.items()})
         return row
 
-    def metrics(params, scene, rng):
-        ego = planner(params, scene, jnp.int32(strategy_id), rng)[:, 0]
-        return jax.vmap(one)(ego, expert_trajectory(scene), scene)
-
-    return jax.jit(metrics)
+    ego = planner(params, scene, jnp.int32(strategy_id), rng)[:, 0]
+    return jax.vmap(one)(ego, expert_trajectory(scene), scene)
 
 
-@by_config("train", "eval", "strategy")
-def _sde_reward(config, strategy: str, samples: int):
-    """``reward(params, scene, rng) -> [samples, B]``: the strategy's reward of stochastic rollouts, jitted (one per
-    config contents)."""
+@functools.partial(jax.jit, static_argnames=("config", "strategy", "samples"))
+def _sde_reward(params, scene, rng, *, config, strategy: str, samples: int):
+    """[samples, B]: the strategy's reward of stochastic rollouts (``config`` a static view)."""
     sampler_config = ml_collections.ConfigDict(config.to_dict())
     sampler_config.grpo.group_size = samples
     sample_group = grpo.make_group_sampler(sampler_config)
     reward_fn = rewards.make_reward_fn(config.grpo.rewards, strategy)
 
-    def reward(params, scene, rng):
-        head = params["decoder"]["heads"][strategy]
-        plans = grpo.ego_plans(sample_group(params, head, scene, rng).x0)  # [S, B, F, 4]
-        return jax.vmap(jax.vmap(lambda p, s: reward_fn(p, s)[0]), in_axes=(0, None))(plans, scene)
-
-    return jax.jit(reward)
+    head = params["decoder"]["heads"][strategy]
+    plans = grpo.ego_plans(sample_group(params, head, scene, rng).x0)  # [S, B, F, 4]
+    return jax.vmap(jax.vmap(lambda p, s: reward_fn(p, s)[0]), in_axes=(0, None))(plans, scene)
 
 
 def evaluate_head(config, params, strategy: str, dataset: SceneDataset, num: int | None = None,
@@ -99,8 +96,11 @@ def evaluate_head(config, params, strategy: str, dataset: SceneDataset, num: int
     several = isinstance(params, dict) and "decoder" not in params
     trees = params if several else {"": params}
     num = len(dataset) if num is None else min(int(num), len(dataset))
-    metrics = _scene_metrics(config, strategy)
-    sde = _sde_reward(config, strategy, int(sde_samples)) if sde_samples > 0 else None
+    view = static_view(config, *EVAL_CONFIG_BLOCKS)
+    rewards.strategy_weights(config.grpo.rewards, strategy)  # a bad table is named before anything is traced
+    metrics = functools.partial(_scene_metrics, config=view, strategy=strategy)
+    sde = (functools.partial(_sde_reward, config=view, strategy=strategy, samples=int(sde_samples))
+           if sde_samples > 0 else None)
     rows = {name: [] for name in trees}
     sde_rewards = {name: [] for name in trees}
     for index, start in enumerate(range(0, num, batch_size)):

@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mdiff_jax.config import static_view
 from mdiff_jax.data.normalization import denormalize_state
 from mdiff_jax.data.scene import SCENE_KEYS
 from mdiff_jax.diffusion import dpm_solver, stochastic
@@ -560,43 +561,50 @@ def make_grpo_step(config, strategy: str) -> Callable:
     the pre-GRPO head), ``loss``, ``policy_loss``, ``head_grad_norm``, ``head_update_norm`` (and ``sigma_mc_mean``
     for the trajectory ratio); ``clip_fraction_mean`` over the updates; ``ratio_dev_first``.
     """
-    g = config.grpo
-    validate_grpo_config(g)
+    validate_grpo_config(config.grpo)
     network.strategy_index(config, strategy)
+    rewards.strategy_weights(config.grpo.rewards, strategy)
+    return functools.partial(grpo_step, config=static_view(config, *STEP_CONFIG_BLOCKS), strategy=strategy)
+
+
+# What a step reads: a config differing elsewhere (schedule, evaluation) shares its compiled program.
+STEP_CONFIG_BLOCKS = ("data", "model", "diffusion", "grpo")
+
+
+@functools.partial(jax.jit, static_argnames=("config", "strategy"), donate_argnums=0)
+def grpo_step(state, batch, rng=None, *, config, strategy: str):
+    """One GRPO step of head ``strategy`` (:func:`make_grpo_step`, which validates ``config`` first); ``config`` is a
+    hashable view (:func:`mdiff_jax.config.static_view`), so jit keeps one program per config contents."""
+    g = config.grpo
     reward_fn = rewards.make_reward_fn(g.rewards, strategy)
     rollout = make_rollout(config)
     update = _make_update(config, strategy)
     per_step = str(g.ratio) == "per_step"
     num_updates = int(g.get("updates_per_batch", 1))  # configs written before the field: one update
-
-    def step(state, batch, rng=None):
-        if rng is None:
-            rng = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"])
-        sampler = _prepare(state["params"], config, batch)
-        keys = jax.random.split(rng, int(g.group_size))
-        if per_step:
-            old = Rollout(*_sample_members(rollout, sampler, state["old_head"], keys, True))
-        else:
-            old = _sample_old_group(rollout, sampler, state["old_head"], keys, int(g.mc_samples),
-                                    _resim_split(config))
-        total, terms = jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(ego_plans(old.x0), _reward_scenes(batch))
-        adv, degenerate = group_advantages(total, float(g.adv_eps), float(g.adv_clip), float(g.degenerate_std))
-        if per_step:
-            loss_fn = _per_step_loss(config, old, adv, state["old_head"], state["ref_head"])
-        else:
-            loss_fn = _trajectory_gaussian_loss(config, rollout, sampler, old, keys, adv, state["ref_head"])
-        carry = (state["params"], state["ema_params"], state["opt_state"])
-        (params, ema_params, opt_state), per_update = jax.lax.scan(
-            lambda c, _: update(c, loss_fn), carry, None, length=num_updates)
-        new_state = dict(state, params=params, ema_params=ema_params, opt_state=opt_state, step=state["step"] + 1)
-        metrics = dict(
-            _reward_metrics(terms, total), **_epoch_metrics(per_update),
-            adv_mean=jnp.mean(adv), adv_std=jnp.std(adv), adv_min=jnp.min(adv), adv_max=jnp.max(adv),
-            adv_abs_mean=jnp.mean(jnp.abs(adv)), degenerate_fraction=jnp.mean(degenerate.astype(jnp.float32)),
-        )
-        return new_state, metrics
-
-    return jax.jit(step, donate_argnums=0)
+    if rng is None:
+        rng = jax.random.fold_in(jax.random.wrap_key_data(state["rng"]), state["step"])
+    sampler = _prepare(state["params"], config, batch)
+    keys = jax.random.split(rng, int(g.group_size))
+    if per_step:
+        old = Rollout(*_sample_members(rollout, sampler, state["old_head"], keys, True))
+    else:
+        old = _sample_old_group(rollout, sampler, state["old_head"], keys, int(g.mc_samples), _resim_split(config))
+    total, terms = jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(ego_plans(old.x0), _reward_scenes(batch))
+    adv, degenerate = group_advantages(total, float(g.adv_eps), float(g.adv_clip), float(g.degenerate_std))
+    if per_step:
+        loss_fn = _per_step_loss(config, old, adv, state["old_head"], state["ref_head"])
+    else:
+        loss_fn = _trajectory_gaussian_loss(config, rollout, sampler, old, keys, adv, state["ref_head"])
+    carry = (state["params"], state["ema_params"], state["opt_state"])
+    (params, ema_params, opt_state), per_update = jax.lax.scan(
+        lambda c, _: update(c, loss_fn), carry, None, length=num_updates)
+    new_state = dict(state, params=params, ema_params=ema_params, opt_state=opt_state, step=state["step"] + 1)
+    metrics = dict(
+        _reward_metrics(terms, total), **_epoch_metrics(per_update),
+        adv_mean=jnp.mean(adv), adv_std=jnp.std(adv), adv_min=jnp.min(adv), adv_max=jnp.max(adv),
+        adv_abs_mean=jnp.mean(jnp.abs(adv)), degenerate_fraction=jnp.mean(degenerate.astype(jnp.float32)),
+    )
+    return new_state, metrics
 
 
 def benchmark(config, strategy: str, params, batch: Mapping[str, Array], repeats: int = 5) -> dict:

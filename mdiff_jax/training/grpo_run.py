@@ -60,7 +60,6 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from mdiff_jax.config_cache import by_config
 from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, steps_per_epoch
 from mdiff_jax.eval.head_eval import evaluate_head
 from mdiff_jax.model import network
@@ -346,10 +345,6 @@ def policy_epoch_steps(config, num_train_scenes: int) -> int:
     return steps if steps > 0 else max(1, steps_per_epoch(num_train_scenes, int(config.train.batch_size)))
 
 
-# An extended run (``run_grpo`` again with a larger ``train.num_steps``) reuses the step it traced before.
-_grpo_step = by_config("train", "eval", "strategy")(grpo.make_grpo_step)
-
-
 class _Run(NamedTuple):  # what every strategy of a run shares
     config: ml_collections.ConfigDict
     workdir: Path
@@ -387,7 +382,7 @@ def _train_strategy(run: _Run, strategy: str, index: int, core: dict, saved: dic
     With a ``selection`` block, ``run.validation`` holds its scenes and ``saved['selection']`` the candidate so far."""
     config, t = run.config, run.config.train
     batch_size, num_steps = int(t.batch_size), int(t.num_steps)
-    step_fn, start = _grpo_step(config, strategy), int(core["step"])
+    step_fn, start = grpo.make_grpo_step(config, strategy), int(core["step"])
     if start >= num_steps:
         return core, saved, global_step
     every = int(config.selection.every) if "selection" in config else 0
