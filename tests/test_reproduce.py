@@ -343,3 +343,33 @@ def test_command_line_errors_are_clear(tmp_path):
     result = _program("--config=experiments/configs/repro_cpu.py", f"--workdir={tmp_path / 'file'}", "--quick")
     assert result.returncode == 1
     assert "reproduce: error: --workdir=" in result.stderr and "is a file, not a directory" in result.stderr
+
+
+def _results(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.results", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=600, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+
+
+def test_results_program_writes_every_section_from_the_json_it_saves(run, tmp_path):
+    """``experiments.results`` on the reproduction's pre-training: RESULTS.md holds the closed-loop table (its log
+    replay score the one in the JSON beside it), the failure breakdown, the worst-rollout figure and Table 1 of the
+    held-out scenes; the generated closed-loop scenes are the first ones of ``make_synthetic``'s set; an unknown
+    agent model is named."""
+    workdir, _ = run
+    out = tmp_path / "RESULTS.md"
+    done = _results(f"--workdir={workdir / 'pretrain'}", f"--out={out}", "--num_scenes=2", "--sim_steps=12",
+                    "--num_held_out=2", "--agents=nonreactive", "--batch=2")
+    assert done.returncode == 0, done.stderr[-3000:]
+    text, files = out.read_text(), tmp_path / "RESULTS_files"
+    closed = json.loads((files / "closed_loop_nonreactive.json").read_text())
+    assert closed["num_scenarios"] == 2 and closed["num_steps"] == 12
+    assert f"| log_replay | {closed['log_replay']['score']:.2f} |" in text
+    for section in ("## Closed loop, nonreactive agents", "share of scenarios each gate zeroed",
+                    "## Open loop, held-out scenes", "| expert |"):
+        assert section in text, section
+    assert (files / "closed_loop_nonreactive_worst.png").stat().st_size > 0
+    assert "## Learning curve" not in text  # one checkpoint: no curve
+    scenes = workdir / "pretrain" / "closed_loop_scenes" / "s11_n2"
+    assert sorted(p.name for p in scenes.glob("*.npz")) == ["scene_000000.npz", "scene_000001.npz"]
+    refused = _results(f"--workdir={workdir / 'pretrain'}", f"--out={tmp_path / 'x.md'}", "--agents=sleepy")
+    assert refused.returncode != 0 and "--agents: unknown ['sleepy']" in refused.stderr
