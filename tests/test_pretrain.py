@@ -58,7 +58,9 @@ def test_outputs_and_exact_resume_after_sigkill(tmp_path, micro_data, straight):
                 "ade_model_median", "ade_constant_velocity_median", "ade_difference_stderr", "ade_model_better_pct",
                 "params_sha256"):
         assert key in summary, key
-    assert summary["ade_num_scenes"] > 0 and 0.0 <= summary["ade_model_better_pct"] <= 100.0
+    # A share of the held-out scenes: a whole number of them (a mean of differences, say, would not be).
+    better = summary["ade_model_better_pct"] * summary["ade_num_scenes"] / 100.0
+    assert summary["ade_num_scenes"] > 0 and better == pytest.approx(round(better), abs=1e-6)
     assert summary["steps"] == 6 and len(summary["params_sha256"]) == 64
     records = [json.loads(line) for line in (straight / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6]
