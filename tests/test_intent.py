@@ -1,4 +1,4 @@
-"""Tests of the intent module: the shipped learned head, low confidence, errors, the encoder, training and evaluation.
+"""Tests of the intent module: the default learned head (trained from the package's data on first use), low confidence, errors, the encoder, training and evaluation.
 
 Utterances the learned head must classify come from the held-out file ``heldout_v2.jsonl`` (chosen by position,
 not by outcome); the MiniLM encoder is loaded once per module and shared.
@@ -22,9 +22,10 @@ from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.intent import dataset, embedding, head, minilm
 
 REPO = Path(__file__).resolve().parents[1]
-# Measured with `python -m experiments.eval_intent` for the shipped head (150/168, 192/202, 201/216; see
+# Measured with `python -m experiments.eval_intent` for the default head (150/168, 192/202, 201/216; see
 # data/README.md). The gated check allows MARGIN below: about two utterances of 168-216 whose near-tied
-# probabilities flip with floating-point differences between machines (the head itself is fixed).
+# probabilities flip with floating-point differences between machines, in the encoder and in the head's training
+# from the same data and seed on first use.
 MEASURED = {"heldout_v2": 150 / 168, "heldout_v4": 192 / 202, "blind_v2": 201 / 216}
 MARGIN = 0.012  # 2 of 168, 2 of 202, 2 of 216
 HELDOUT = {"heldout_v2": dataset.HELDOUT_V2_PATH, "heldout_v4": dataset.HELDOUT_PATH,
@@ -56,7 +57,7 @@ def test_default_head_is_small_cached_and_keyed_by_its_sources(embedding_backend
 
 
 def test_heldout_lines_of_every_category(embedding_backend):
-    """One held-out v2 line per category and strategy (28). The shipped head gets 27 right (the miss is German,
+    """One held-out v2 line per category and strategy (28). The default head gets 27 right (the miss is German,
     "Bitte sanft fahren, mir ist übel."); the floors allow two more flips overall, one per category."""
     examples = _first_per_category_and_strategy()
     assert len(examples) == 28
