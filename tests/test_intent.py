@@ -1,4 +1,5 @@
-"""Tests of the intent module: the default learned head (trained from the package's data on first use), low confidence, errors, the encoder, training and evaluation.
+"""Tests of the intent module: the default learned head (trained from the package's data on first use), low
+confidence, errors, the encoder, training and evaluation.
 
 Utterances the learned head must classify come from the held-out file ``heldout_v2.jsonl`` (chosen by position,
 not by outcome); the MiniLM encoder is loaded once per module and shared.
