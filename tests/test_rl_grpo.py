@@ -284,6 +284,8 @@ def _rewarded_speeds(config, params, step, batch, steps: int = 6) -> list[float]
 def test_a_few_steps_increase_the_rewarded_speed():
     config, params, step, batch = setup_for("trajectory_gaussian")  # reward: velocity only
     speeds = _rewarded_speeds(config, params, step, batch)
+    # Without an update (learning rate 0) the sampled groups' mean speed moves by under 1e-4 from step to step, its
+    # noise alone; these six steps multiply it about 5x. 1.2x lies far from both.
     assert speeds[-1] > 1.2 * speeds[0], speeds
 
 
@@ -300,4 +302,6 @@ def test_the_update_follows_the_sign_of_the_reward():
         speeds[sign] = _rewarded_speeds(c, params, grpo.make_grpo_step(c, STRATEGY), batch, steps=8)
     faster, slower = speeds[1.0], speeds[-1.0]
     assert slower[0] == pytest.approx(faster[0], rel=1e-5)  # the same first group, before any update
+    # Eight steps at 1e-3 move the speed by about x1.36 and x0.955, learning rate 0 by under 1e-4: the margins sit
+    # between the two, on the side of each sign.
     assert faster[-1] > 1.05 * faster[0] and slower[-1] < 0.99 * slower[0], speeds
