@@ -61,7 +61,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from mdiff_jax.config import static_view
+from mdiff_jax.config import GRPO_BLOCKS, static_view
 from mdiff_jax.data.normalization import denormalize_state
 from mdiff_jax.data.scene import SCENE_KEYS
 from mdiff_jax.diffusion import dpm_solver, stochastic
@@ -277,37 +277,29 @@ def _sample_members(rollout, sampler: _Sampler, head, keys: jax.Array, record: b
     return jax.vmap(lambda k, x: rollout(sampler, head, k, record, x_start=x, **kwargs))(keys, x_start)
 
 
-def _mc_samples(rollout, sampler: _Sampler, head, keys: jax.Array, split, x_split=None) -> tuple[Array, Array]:
-    """(x0, x_split) of the Monte Carlo members ``keys``: the whole chain, or with ``split`` steps split.. only,
-    from ``x_split`` (computed here first when not given). Old and current policy both call this, so their samples
-    come from the same computation (same batch shapes) and agree bitwise when the heads do."""
+def _mc_samples(rollout, sampler: _Sampler, head, keys: jax.Array, split, x_split) -> Array:
+    """x0 of the Monte Carlo members ``keys``: the whole chain, or with ``split`` only the steps from ``split`` on,
+    started from ``x_split``. The old group's first members (:func:`_sample_old_group`) and the current policy's
+    replay both come from here, with the same batch shape, so they agree bitwise when the heads do."""
     if split is None:
-        return _sample_members(rollout, sampler, head, keys)[0], None
-    if x_split is None:
-        x_split = _sample_members(rollout, sampler, head, keys, stop=split)[0]
-    return _sample_members(rollout, sampler, head, keys, x_start=x_split, start=split)[0], x_split
+        return _sample_members(rollout, sampler, head, keys)[0]
+    return _sample_members(rollout, sampler, head, keys, x_start=x_split, start=split)[0]
 
 
 def _sample_old_group(rollout, sampler: _Sampler, head, keys: jax.Array, mc_samples: int, split) -> Rollout:
     """The group for the trajectory-level ratio, its first ``mc_samples`` members the old policy's Monte Carlo
     samples.
 
-    Those must be computed exactly as the current policy's replay of the same keys (same batch shape), or float
-    rounding that depends on the batch size breaks rho == 1 on-policy (observed: 1.5e-5 with one vmap over G on
-    CPU). The replay runs from the state entering step ``split`` (returned as ``x_split``), so with a split only the
-    steps after it need their own vmap; the steps before it run as one vmap over the whole group.
+    Those must be computed exactly as the current policy's replay of the same keys (:func:`_mc_samples`, same batch
+    shape), or float rounding that depends on the batch size breaks rho == 1 on-policy (observed: 1.5e-5 with one
+    vmap over G on CPU). The replay runs from the state entering step ``split`` (returned as ``x_split``), so with a
+    split only the steps after it need their own vmap; the steps before it run as one vmap over the whole group.
     """
-    if split is None:
-        first = _sample_members(rollout, sampler, head, keys[:mc_samples])[0]
-        if mc_samples == keys.shape[0]:
-            return Rollout(first)
-        rest = _sample_members(rollout, sampler, head, keys[mc_samples:])[0]
-        return Rollout(jnp.concatenate([first, rest]))
-    x_split = _sample_members(rollout, sampler, head, keys, stop=split)[0]
     parts = [slice(0, mc_samples)] + ([slice(mc_samples, None)] if mc_samples < keys.shape[0] else [])
-    finish = [_sample_members(rollout, sampler, head, keys[part], x_start=x_split[part], start=split)[0]
-              for part in parts]
-    return Rollout(jnp.concatenate(finish), x_split=x_split[:mc_samples])
+    x_split = None if split is None else _sample_members(rollout, sampler, head, keys, stop=split)[0]
+    x0 = [_mc_samples(rollout, sampler, head, keys[part], split, None if x_split is None else x_split[part])
+          for part in parts]
+    return Rollout(jnp.concatenate(x0), x_split=None if x_split is None else x_split[:mc_samples])
 
 
 def make_group_sampler(config) -> Callable:
@@ -428,7 +420,7 @@ def _trajectory_gaussian_loss(config, rollout, sampler, old: Rollout, keys, adv,
     logp_old = diag_gaussian_log_prob(tau_old, mu_old, sigma_old, reduction)
 
     def mc_fit(head):
-        tau = _mc_samples(rollout, sampler, head, keys[:s], split, old.x_split)[0]
+        tau = _mc_samples(rollout, sampler, head, keys[:s], split, old.x_split)
         return gaussian_fit(coords(tau), floor)
 
     # The reference fit (S forward rollouts, or their last k steps from the old chains' states) once per batch.
@@ -564,11 +556,7 @@ def make_grpo_step(config, strategy: str) -> Callable:
     validate_grpo_config(config.grpo)
     network.strategy_index(config, strategy)
     rewards.strategy_weights(config.grpo.rewards, strategy)
-    return functools.partial(grpo_step, config=static_view(config, *STEP_CONFIG_BLOCKS), strategy=strategy)
-
-
-# What a step reads: a config differing elsewhere (schedule, evaluation) shares its compiled program.
-STEP_CONFIG_BLOCKS = ("data", "model", "diffusion", "grpo")
+    return functools.partial(grpo_step, config=static_view(config, *GRPO_BLOCKS), strategy=strategy)
 
 
 @functools.partial(jax.jit, static_argnames=("config", "strategy"), donate_argnums=0)
