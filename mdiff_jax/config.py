@@ -98,6 +98,12 @@ def get_base_config() -> ml_collections.ConfigDict:
     return c
 
 
+# The blocks a planner reads (the network, its data layout and the sampler), and with them what GRPO and a head's
+# evaluation read: functions jitted with a static_view of these share programs across configs differing elsewhere.
+MODEL_BLOCKS = ("data", "model", "diffusion")
+GRPO_BLOCKS = MODEL_BLOCKS + ("grpo",)
+
+
 def static_view(config, *blocks: str) -> ml_collections.FrozenConfigDict:
     """The top-level ``blocks`` of ``config`` as a hashable ``FrozenConfigDict``, for a ``jax.jit`` static argument.
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from mdiff_jax.config import static_view
+from mdiff_jax.config import MODEL_BLOCKS, static_view
 from mdiff_jax.eval import failures
 from mdiff_jax.sim import metrics, pdm, rollout, scenario
 
@@ -77,7 +77,7 @@ def model_rollout(config, *, current: int, num_steps: int, plan_interval: int, r
     strategy id is traced) and every parameter tree of ``config``'s model; jit keys it on the config's model,
     data and diffusion blocks and the settings.
     """
-    return functools.partial(_jitted_model_rollout, config=static_view(config, "data", "model", "diffusion"),
+    return functools.partial(_jitted_model_rollout, config=static_view(config, *MODEL_BLOCKS),
                              current=current, num_steps=num_steps, plan_interval=plan_interval, reactive=reactive)
 
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from matplotlib.lines import Line2D
 
-from mdiff_jax.config import static_view
+from mdiff_jax.config import MODEL_BLOCKS, static_view
 from mdiff_jax.data.scene import INPUT_KEYS, SCENE_KEYS
 from mdiff_jax.eval import plot_scene
 from mdiff_jax.eval.plot_scene import new_figure
@@ -75,7 +75,7 @@ def plan_strategies(config, params, scenes: Mapping[str, np.ndarray], seed: int 
     """
     batch = {k: jnp.asarray(scenes[k]) for k in INPUT_KEYS}
     plans = _plan_all_strategies(params, batch, jax.random.key(seed),
-                                 config=static_view(config, "data", "model", "diffusion"))  # [K, B, P, F, 4]
+                                 config=static_view(config, *MODEL_BLOCKS))  # [K, B, P, F, 4]
     ego = np.asarray(jax.device_get(plans[:, :, 0]))
     return {name: ego[k] for k, name in enumerate(network.strategy_names(config))}
 

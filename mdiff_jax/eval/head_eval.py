@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from mdiff_jax.config import static_view
+from mdiff_jax.config import GRPO_BLOCKS, static_view
 from mdiff_jax.data.loader import SceneDataset, read_batch
 from mdiff_jax.eval.open_loop import TABLE1_COLUMNS, expert_trajectory, trajectory_statistics
 from mdiff_jax.model import network
@@ -33,10 +33,6 @@ from mdiff_jax.rl import grpo, rewards
 
 # Columns of a head's row (plus ``reward/<term>`` for each weighted term and, optionally, ``reward_sde``).
 STYLE_COLUMNS = ("reward",) + TABLE1_COLUMNS + ("following_distance", "following_distance_valid")
-
-
-# The blocks a head's evaluation reads: configs differing elsewhere share its compiled programs.
-EVAL_CONFIG_BLOCKS = ("data", "model", "diffusion", "grpo")
 
 
 @functools.partial(jax.jit, static_argnames=("config", "strategy"))
@@ -96,7 +92,7 @@ def evaluate_head(config, params, strategy: str, dataset: SceneDataset, num: int
     several = isinstance(params, dict) and "decoder" not in params
     trees = params if several else {"": params}
     num = len(dataset) if num is None else min(int(num), len(dataset))
-    view = static_view(config, *EVAL_CONFIG_BLOCKS)
+    view = static_view(config, *GRPO_BLOCKS)
     rewards.strategy_weights(config.grpo.rewards, strategy)  # a bad table is named before anything is traced
     metrics = functools.partial(_scene_metrics, config=view, strategy=strategy)
     sde = (functools.partial(_sde_reward, config=view, strategy=strategy, samples=int(sde_samples))
