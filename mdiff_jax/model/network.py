@@ -655,13 +655,13 @@ def trunk_forward(
         y, modulations = _step_condition(params, config, cond, t, lookup=True)
     args = (x_t.reshape(batch, agents, -1), modulations, cond.cross_key_values, cond.self_attn_mask, train,
             plans_per_scene)
+    extras = dict(cpu_kernels=uses_cpu_kernels(config), **_preconditioning(config, x_t, t))
     if return_intermediates:
         features, state = trunk.apply(variables, *args, rngs=rngs, mutable=["intermediates"])
         intermediates = {**_flatten_intermediates(time_state["intermediates"]),
                          **_flatten_intermediates(state["intermediates"])}
-        return TrunkOutput(features, y, uses_cpu_kernels(config), **_preconditioning(config, x_t, t)), intermediates
-    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y, uses_cpu_kernels(config),
-                       **_preconditioning(config, x_t, t))
+        return TrunkOutput(features, y, **extras), intermediates
+    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y, **extras)
 
 
 def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
