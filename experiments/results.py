@@ -63,9 +63,8 @@ def held_out_scenes(config) -> Path:
     return Path(_WORKDIR.value) / "data" / "eval"
 
 
-def closed_loop_section(config, params, scenes: Path, files: Path, agents: str) -> str:
+def closed_loop_section(config, params, scenarios, paths, files: Path, agents: str) -> str:
     """One agent model's table, log-replay failures and failure breakdown, and its worst-rollouts figure."""
-    scenarios, paths = closed_loop_eval.load_scenarios(scenes)
     num_steps = closed_loop_eval.resolve_num_steps(scenarios, _SIM_STEPS.value)
     worst = {}
     result = closed_loop_eval.evaluate_closed_loop(
@@ -88,12 +87,11 @@ def open_loop_section(config, params, files: Path) -> str:
     return f"## Open loop, held-out scenes ({source})\n\n{open_loop.table1_markdown(result)}\n"
 
 
-def curve_section(scenes: Path, files: Path) -> str:
+def curve_section(scenarios, paths, files: Path) -> str:
     """The non-reactive score of every saved checkpoint (empty with fewer than two)."""
     steps = learning_curve.checkpoint_steps(_WORKDIR.value)
     if not _CURVE.value or len(steps) < 2:
         return ""
-    scenarios, paths = closed_loop_eval.load_scenarios(scenes)
     curve = learning_curve.learning_curve(_WORKDIR.value, scenarios, paths, steps=steps, batch=_BATCH.value,
                                           num_steps=closed_loop_eval.resolve_num_steps(scenarios, _SIM_STEPS.value))
     (files / "learning_curve.json").write_text(json.dumps(curve, indent=2) + "\n")
@@ -125,9 +123,10 @@ def main(argv):
     files.mkdir(parents=True, exist_ok=True)
     config, params = load_model(_WORKDIR.value)
     scenes = closed_loop_scenes()
+    scenarios, paths = closed_loop_eval.load_scenarios(scenes)
     sections = [header(config, scenes)]
-    sections += [closed_loop_section(config, params, scenes, files, agents) for agents in _AGENTS.value]
-    sections += [open_loop_section(config, params, files), curve_section(scenes, files)]
+    sections += [closed_loop_section(config, params, scenarios, paths, files, agents) for agents in _AGENTS.value]
+    sections += [open_loop_section(config, params, files), curve_section(scenarios, paths, files)]
     out.write_text("\n".join(s for s in sections if s))
     logging.info("wrote %s and %s/", out, files)
     print(out.read_text())
