@@ -98,14 +98,23 @@ def _keep_worst(worst: list, ep, scores, start: int, count: int, keep: int) -> l
     return worst
 
 
+def _local_devices(devices=None) -> list:
+    """``devices``, or every local device: what closed-loop batches are spread over."""
+    return list(jax.local_devices() if devices is None else devices)
+
+
+def _mesh(devices: list) -> Mesh:
+    return Mesh(np.array(devices), ("data",))
+
+
 def scenario_sharding(batch: int, devices=None) -> NamedSharding | None:
     """A batch of ``batch`` scenarios split over ``devices`` (default: the local devices) on its leading axis, or
     None where one device runs it whole: a single device, or a batch that does not divide evenly (padding it would
     change the shapes, and with them the planner's noise)."""
-    devices = list(jax.local_devices() if devices is None else devices)
+    devices = _local_devices(devices)
     if len(devices) == 1 or batch % len(devices):
         return None
-    return NamedSharding(Mesh(np.array(devices), ("data",)), PartitionSpec("data"))
+    return NamedSharding(_mesh(devices), PartitionSpec("data"))
 
 
 def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive=False, num_steps=rollout.NUM_STEPS,
@@ -188,10 +197,10 @@ def evaluate_closed_loop(config, params, scenarios, *, reactive: bool = False, n
               "strategies": {}, "per_scenario_score": {}}
     names = network.strategy_names(config) if strategies is None else tuple(strategies)
     runs = []
-    local = list(jax.local_devices() if devices is None else devices)
+    local = _local_devices(devices)
     if names and len(local) > 1:
         # Parameters committed to one device (a trainer's) cannot meet scenarios sharded over several.
-        params = jax.device_put(params, NamedSharding(Mesh(np.array(local), ("data",)), PartitionSpec()))
+        params = jax.device_put(params, NamedSharding(_mesh(local), PartitionSpec()))
     if names:
         model = rollout.model_planner(params, config)
         model_fn = functools.partial(model_rollout(config, current=int(scenarios[0]["current_index"]),
