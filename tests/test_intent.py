@@ -77,7 +77,13 @@ def test_decision_fields_history_and_strategy_ids(embedding_backend):
     example = examples[0]
     decision = intent.parse(example.text, example.history, backend=embedding_backend)
     assert isinstance(decision, intent.Decision) and decision.rationale.startswith("[embedding]")
-    assert 0.0 <= decision.confidence <= 1.0 and "turn 2" in decision.rationale
+    assert "turn 2" in decision.rationale
+    # The confidence is the head's calibrated probability of the chosen strategy at the last turn, said in the
+    # strategy that the earlier turns left in force: a decision that reported another turn's or strategy's
+    # probability (or the unscaled logits' softmax) fails this.
+    before = intent.parse(example.history[-1], example.history[:-1], backend=embedding_backend).strategy
+    final, _ = embedding_backend.probabilities(example.text, before)
+    assert decision.confidence == pytest.approx(float(final[embedding.KNOWN_STRATEGIES.index(decision.strategy)]), abs=1e-6)
     reordered = ("comfortable", "base", "conservative", "aggressive")
     again = intent.parse(example.text, example.history, backend=embedding_backend, strategies=reordered)
     assert again.strategy == decision.strategy and again.strategy_id(reordered) == reordered.index(decision.strategy)
@@ -306,7 +312,11 @@ def test_train_intent_program_end_to_end(tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     assert summary["generated_train"] + summary["generated_validation"] > 80 and summary["temperature"] > 0
-    assert 0.0 <= summary["validation"]["ece"] <= 1.0
+    # ECE is a bin-mass-weighted sum of |confidence - accuracy| gaps, so by the triangle inequality it is at least the
+    # overall gap |mean confidence - accuracy|; an unweighted or signed sum over bins breaks this. 1e-6: the mean
+    # confidence is a float32 mean, the ECE a float64 sum.
+    validation = summary["validation"]
+    assert validation["ece"] >= abs(validation["mean_confidence"] - validation["accuracy"]) - 1e-6
     trained = head.Head.load(output)
     assert trained.w1.shape == (2 * 384 + 4, 16) and trained.temperature == pytest.approx(summary["temperature"])
 
