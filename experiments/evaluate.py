@@ -19,7 +19,7 @@ from pathlib import Path
 from absl import app, flags, logging
 
 from mdiff_jax.diffusion import guidance
-from mdiff_jax.eval import closed_loop_eval, failures, figures
+from mdiff_jax.eval import closed_loop_eval, closed_loop_report
 from mdiff_jax.training.metrics import write_evaluation_events
 from mdiff_jax.training.run_dir import load_model
 
@@ -82,22 +82,14 @@ def closed_loop_main():
         num_steps = closed_loop_eval.resolve_num_steps(scenarios, _STEPS.value)
     except ValueError as e:
         raise app.UsageError(f"--{e}") from None
-    worst = {}
-    result = closed_loop_eval.evaluate_closed_loop(
-        config, params, scenarios, reactive=_AGENTS.value == "reactive", num_steps=num_steps,
-        plan_interval=_INTERVAL.value, batch=_BATCH.value, seed=_SEED.value, baselines=_BASELINES.value, paths=paths,
-        log=lambda name, row: logging.info("%s: %s", name, row), log_replay_fractions=fractions,
-        tags=failures.tags_of_files(paths, num_steps), worst=worst)
     out = Path(_OUT.value)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    write_evaluation_events(out, result, workdir=_WORKDIR.value, step=_STEP.value)  # TensorBoard scalars beside it
-    report = closed_loop_eval.markdown_report(result)
-    out.with_suffix(".md").write_text(report)
-    figure = out.with_name(out.stem + "_worst.png")
-    figures.save_worst_rollouts(worst, result["scenarios"], result["per_scenario_gates"], figure)
-    print(report)
-    logging.info("wrote %s, %s and %s", out, out.with_suffix(".md"), figure)
+    report = closed_loop_report.evaluate_and_report(
+        config, params, scenarios, paths, out, reactive=_AGENTS.value == "reactive", num_steps=num_steps,
+        plan_interval=_INTERVAL.value, batch=_BATCH.value, seed=_SEED.value, baselines=_BASELINES.value,
+        log=lambda name, row: logging.info("%s: %s", name, row), log_replay_fractions=fractions)
+    write_evaluation_events(out, report.result, workdir=_WORKDIR.value, step=_STEP.value)  # TensorBoard beside it
+    print(report.markdown)
+    logging.info("wrote %s, %s and %s", out, out.with_suffix(".md"), report.worst_figure)
 
 
 def open_loop_main():

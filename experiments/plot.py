@@ -49,16 +49,19 @@ flags.mark_flags_as_mutual_exclusive(["kind", "curves"], required=True)
 
 def _figure() -> Path:
     from mdiff_jax.eval import figures
+    from mdiff_jax.training.run_dir import load_model
 
     if _KIND.value not in figures.KINDS:
         raise app.UsageError(f"--kind must be one of {', '.join(figures.KINDS)}, got {_KIND.value!r}")
     if not _OUT.value:
         raise app.UsageError("--out is required with --kind")
+    out = figures.check_figure_request(_KIND.value, _OUT.value, _FILE.value, _DATA.value)  # before the model loads
+    config, params = load_model(_WORKDIR.value, _RANDOM_INIT.value)
+    name = Path(_WORKDIR.value).name if _WORKDIR.value else f"random init {Path(_RANDOM_INIT.value).stem}"
     return figures.make_figure(
-        _KIND.value, _OUT.value, workdir=_WORKDIR.value, random_init_config=_RANDOM_INIT.value, file=_FILE.value,
-        data=_DATA.value, num=_NUM.value, strategy=_STRATEGY.value, num_steps=_STEPS.value, frames=_FRAMES.value,
-        gif_stride=_STRIDE.value, reactive=_REACTIVE.value, plan_interval=_INTERVAL.value, seed=_SEED.value,
-        radius=_RADIUS.value)
+        _KIND.value, out, config, params, model_name=name, file=_FILE.value, data=_DATA.value, num=_NUM.value,
+        strategy=_STRATEGY.value, num_steps=_STEPS.value, frames=_FRAMES.value, gif_stride=_STRIDE.value,
+        reactive=_REACTIVE.value, plan_interval=_INTERVAL.value, seed=_SEED.value, radius=_RADIUS.value)
 
 
 def main(argv):

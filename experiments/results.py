@@ -25,7 +25,7 @@ from absl import app, flags, logging
 from mdiff_jax.config import data_config
 from mdiff_jax.data.loader import SceneDataset
 from mdiff_jax.data.synthetic import write_dataset
-from mdiff_jax.eval import closed_loop_eval, failures, figures, open_loop
+from mdiff_jax.eval import closed_loop_eval, closed_loop_report, open_loop
 from mdiff_jax.training import learning_curve
 from mdiff_jax.training.run_dir import load_model
 
@@ -66,16 +66,13 @@ def held_out_scenes(config) -> Path:
 def closed_loop_section(config, params, scenarios, paths, files: Path, agents: str) -> str:
     """One agent model's table, log-replay failures and failure breakdown, and its worst-rollouts figure."""
     num_steps = closed_loop_eval.resolve_num_steps(scenarios, _SIM_STEPS.value)
-    worst = {}
-    result = closed_loop_eval.evaluate_closed_loop(
-        config, params, scenarios, reactive=agents == "reactive", num_steps=num_steps, batch=_BATCH.value,
-        paths=paths, tags=failures.tags_of_files(paths, num_steps), worst=worst,
+    report = closed_loop_report.evaluate_and_report(
+        config, params, scenarios, paths, files / f"closed_loop_{agents}.json", reactive=agents == "reactive",
+        num_steps=num_steps, batch=_BATCH.value,
         log=lambda name, row: logging.info("%s %s: %s", agents, name, row["score"]))
-    (files / f"closed_loop_{agents}.json").write_text(json.dumps(result, indent=2) + "\n")
-    figure = files / f"closed_loop_{agents}_worst.png"
-    figures.save_worst_rollouts(worst, result["scenarios"], result["per_scenario_gates"], figure)
-    return (f"## Closed loop, {agents} agents\n\n{closed_loop_eval.markdown_report(result)}\n"
-            f"The three worst rollouts of each planner:\n\n![worst rollouts]({files.name}/{figure.name})\n")
+    figure = f"{files.name}/{report.worst_figure.name}"
+    return (f"## Closed loop, {agents} agents\n\n{report.markdown}\n"
+            f"The three worst rollouts of each planner:\n\n![worst rollouts]({figure})\n")
 
 
 def open_loop_section(config, params, files: Path) -> str:

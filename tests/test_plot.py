@@ -17,6 +17,7 @@ sys.path.insert(0, str(REPO))
 from mdiff_jax.data.io import SceneFileError  # noqa: E402
 from mdiff_jax.data.synthetic import write_dataset  # noqa: E402
 from mdiff_jax.eval import figures  # noqa: E402
+from mdiff_jax.training.run_dir import load_model  # noqa: E402
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # The micro model with two heads and plans long enough for the closed-loop LQR (future_len > 10).
@@ -46,6 +47,17 @@ def setup(tmp_path_factory):
     return str(config_file), root / "data"
 
 
+@pytest.fixture(scope="module")
+def model(setup):
+    """(config, params) of the micro random-init model, loaded once for every figure."""
+    return load_model(random_init_config=setup[0])
+
+
+def _make(model, kind, out, **kwargs) -> Path:
+    config, params = model
+    return figures.make_figure(kind, out, config, params, model_name="micro", **kwargs)
+
+
 def assert_png(path: Path, min_bytes: int = 10_000) -> tuple[int, int]:
     """The file is a PNG (signature, IHDR) of a real picture; returns (width, height)."""
     data = path.read_bytes()
@@ -62,22 +74,22 @@ def assert_png(path: Path, min_bytes: int = 10_000) -> tuple[int, int]:
     ("profiles", {"data": "DATA", "num": 2, "batch_size": 1}),  # the mean of two scenes, one compiled shape
     ("rollout", {"strategy": "aggressive", "num_steps": STEPS, "frames": 3}),
 ])
-def test_each_kind_writes_a_png(setup, tmp_path, kind, extra):
+def test_each_kind_writes_a_png(setup, model, tmp_path, kind, extra):
     config_file, data = setup
     kwargs = {k: (str(data) if v == "DATA" else v) for k, v in extra.items()}
     if "data" not in kwargs:
         kwargs["file"] = str(data / "scene_000000.npz")
-    out = figures.make_figure(kind, tmp_path / f"{kind}.png", random_init_config=config_file, **kwargs)
+    out = _make(model, kind, tmp_path / f"{kind}.png", **kwargs)
     assert out == tmp_path / f"{kind}.png"
     assert_png(out)
 
 
-def test_rollout_gif(setup, tmp_path):
+def test_rollout_gif(setup, model, tmp_path):
     if not figures.gif_writer_available():
         pytest.skip("Pillow is not installed: no GIF writer")
     config_file, data = setup
-    out = figures.make_figure("rollout", tmp_path / "drive.gif", random_init_config=config_file,
-                              file=str(data / "scene_000001.npz"), num_steps=STEPS, gif_stride=3)
+    out = _make(model, "rollout", tmp_path / "drive.gif", file=str(data / "scene_000001.npz"), num_steps=STEPS,
+                gif_stride=3)
     head = out.read_bytes()[:6]
     assert head in (b"GIF89a", b"GIF87a") and out.stat().st_size > 10_000
     from PIL import Image  # noqa: PLC0415  (present: the writer is)
@@ -90,8 +102,7 @@ def test_gif_without_pillow_suggests_png(setup, tmp_path, monkeypatch):
     config_file, data = setup
     monkeypatch.setattr(figures, "gif_writer_available", lambda: False)
     with pytest.raises(RuntimeError, match=r"Pillow.*--out=FILE\.png"):
-        figures.make_figure("rollout", tmp_path / "drive.gif", random_init_config=config_file,
-                            file=str(data / "scene_000000.npz"), num_steps=STEPS)
+        figures.check_figure_request("rollout", tmp_path / "drive.gif", str(data / "scene_000000.npz"))
     assert not (tmp_path / "drive.gif").exists()
 
 
@@ -99,14 +110,15 @@ def test_bad_arguments_are_named(setup, tmp_path):
     config_file, data = setup
     scene = str(data / "scene_000000.npz")
     with pytest.raises(SceneFileError, match="nowhere.npz"):
-        figures.make_figure("strategies", tmp_path / "x.png", random_init_config=config_file,
-                            file=str(tmp_path / "nowhere.npz"))
+        figures.check_figure_request("strategies", tmp_path / "x.png", str(tmp_path / "nowhere.npz"))
     with pytest.raises(ValueError, match="exactly one of --workdir and --random_init_config"):
-        figures.make_figure("strategies", tmp_path / "x.png", file=scene)
+        load_model()
     with pytest.raises(ValueError, match="exactly one of --file"):
-        figures.make_figure("profiles", tmp_path / "x.png", random_init_config=config_file, file=scene, data=str(data))
+        figures.check_figure_request("profiles", tmp_path / "x.png", scene, str(data))
     with pytest.raises(ValueError, match=r"\.png \(filmstrip\) or \.gif"):
-        figures.make_figure("rollout", tmp_path / "x.jpg", random_init_config=config_file, file=scene)
+        figures.check_figure_request("rollout", tmp_path / "x.jpg", scene)
+    with pytest.raises(ValueError, match="unknown figure kind"):
+        figures.check_figure_request("heatmap", tmp_path / "x.png", scene)
 
 
 def _plot(*args) -> subprocess.CompletedProcess:

@@ -34,7 +34,6 @@ from mdiff_jax.eval.plot_scene import new_figure
 from mdiff_jax.model import network
 from mdiff_jax.planner import plan_all_strategies
 from mdiff_jax.rl import rewards
-from mdiff_jax.training.run_dir import load_model
 
 STRATEGY_COLORS = {"base": "#607d8b", "aggressive": "#d62728", "conservative": "#1f77b4", "comfortable": "#2ca02c"}
 _EXTRA_COLORS = ("#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f", "#000080", "#556b2f",
@@ -426,30 +425,13 @@ def _one(scene: Mapping[str, np.ndarray]) -> dict:
     return {k: np.asarray(scene[k])[None] for k in SCENE_KEYS}
 
 
-def make_figure(kind: str, out, *, workdir: str | None = None, random_init_config: str | None = None,
-                file: str | None = None, data: str | None = None, num: int | None = None,
-                strategy: str | None = None, num_steps: int = 149, frames: int = 6, gif_stride: int = 2,
-                reactive: bool = False, plan_interval: int = 1, seed: int = 0, batch_size: int = 16,
-                radius: float | None = None) -> Path:
-    """Writes one figure (``experiments/plot.py``); returns its path.
-
-    Args:
-      kind: 'strategies' (one scene, every head's plan), 'profiles' (speed / acceleration of every head and the
-        expert, one scene or the mean over ``num`` scenes of ``data``), 'rollout' (closed loop under ``strategy``:
-        a PNG filmstrip of ``frames`` frames, or a GIF when ``out`` ends in .gif).
-      out: the image file (its folder is created).
-      workdir / random_init_config: the model (exactly one).
-      file: the scene file (strategies, rollout; profiles unless ``data``).
-      data, num: a folder of scene files and how many to average (profiles).
-      strategy, num_steps, frames, gif_stride, reactive, plan_interval: the rollout (head, 0.1 s steps, filmstrip
-        frames, GIF frame stride, IDM agents, planner call interval).
-      seed: planning noise. batch_size: scenes per planning call (profiles). radius: view half-width (strategies).
+def check_figure_request(kind: str, out, file: str | None = None, data: str | None = None) -> Path:
+    """Checks a figure request before any model is loaded or work is done; returns ``out`` as a Path.
 
     Raises:
-      ValueError: bad arguments (named). mdiff_jax.data.io.SceneFileError: a missing or bad scene file (named).
+      ValueError: bad arguments (named). mdiff_jax.data.io.SceneFileError: a missing scene file (named).
+      RuntimeError: a GIF asked for where no GIF writer is installed.
     """
-    from mdiff_jax.data.loader import SceneDataset, read_batch
-
     if kind not in KINDS:
         raise ValueError(f"unknown figure kind {kind!r}; choose one of {KINDS}")
     out = Path(out)
@@ -460,15 +442,40 @@ def make_figure(kind: str, out, *, workdir: str | None = None, random_init_confi
     if kind != "profiles" and file is None:
         raise ValueError(f"--kind={kind} needs --file=SCENE.npz")
     if kind == "rollout" and out.suffix.lower() == GIF_SUFFIX and not gif_writer_available():
-        raise _no_gif_writer(out)  # before any work
-    if file is not None and not Path(file).is_file():  # before the model is loaded
+        raise _no_gif_writer(out)
+    if file is not None and not Path(file).is_file():
         from mdiff_jax.data.io import SceneFileError
 
         raise SceneFileError(file, "no such scene file")
-    config, params = load_model(workdir, random_init_config)
+    return out
+
+
+def make_figure(kind: str, out, config, params, *, model_name: str, file: str | None = None,
+                data: str | None = None, num: int | None = None, strategy: str | None = None, num_steps: int = 149,
+                frames: int = 6, gif_stride: int = 2, reactive: bool = False, plan_interval: int = 1,
+                seed: int = 0, batch_size: int = 16, radius: float | None = None) -> Path:
+    """Writes one figure of a model (``experiments/plot.py``); returns its path.
+
+    Args:
+      kind: 'strategies' (one scene, every head's plan), 'profiles' (speed / acceleration of every head and the
+        expert, one scene or the mean over ``num`` scenes of ``data``), 'rollout' (closed loop under ``strategy``:
+        a PNG filmstrip of ``frames`` frames, or a GIF when ``out`` ends in .gif).
+      out: the image file (its folder is created).
+      config, params: the model (``mdiff_jax.training.run_dir.load_model``); model_name: its name in titles.
+      file: the scene file (strategies, rollout; profiles unless ``data``).
+      data, num: a folder of scene files and how many to average (profiles).
+      strategy, num_steps, frames, gif_stride, reactive, plan_interval: the rollout (head, 0.1 s steps, filmstrip
+        frames, GIF frame stride, IDM agents, planner call interval).
+      seed: planning noise. batch_size: scenes per planning call (profiles). radius: view half-width (strategies).
+
+    Raises:
+      As :func:`check_figure_request`; mdiff_jax.data.io.SceneFileError also for a bad scene file.
+    """
+    from mdiff_jax.data.loader import SceneDataset, read_batch
+
+    out = check_figure_request(kind, out, file, data)
     out.parent.mkdir(parents=True, exist_ok=True)
     scene = load_scene_file(file, config) if file is not None else None
-    model_name = Path(workdir).name if workdir else f"random init {Path(random_init_config).stem}"
 
     if kind == "strategies":
         plans = {name: p[0] for name, p in plan_strategies(config, params, _one(scene), seed=seed).items()}
