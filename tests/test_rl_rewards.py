@@ -112,6 +112,31 @@ def test_separating_axis_test_is_oriented():
     assert bool(rewards.boxes_overlap(jnp.zeros(2), u1, h1, jnp.array([1.0, 1.0]), u2, h2))
 
 
+def test_separating_axis_test_agrees_with_the_polygon_test():
+    """The reward's closed-form box test against the simulator's general convex-polygon test (edge normals of the
+    corner polygons) on 4,000 random box pairs, about a third overlapping: a swapped sin / cos term or a wrong
+    width axis disagrees on some of them. Pairs within 1e-4 m of touching are left out: the two sum in other orders."""
+    from mdiff_jax.sim import geometry
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    centres = rng.uniform(-6.0, 6.0, (2, n, 2)).astype(np.float32)
+    headings = rng.uniform(-np.pi, np.pi, (2, n)).astype(np.float32)
+    halves = rng.uniform(0.2, 3.0, (2, n, 2)).astype(np.float32)  # (half length, half width)
+    units = np.stack([np.cos(headings), np.sin(headings)], -1)
+    fast = np.asarray(rewards.boxes_overlap(centres[0], units[0], halves[0], centres[1], units[1], halves[1]))
+    corners = [geometry.box_corners(centres[i, :, 0], centres[i, :, 1], headings[i], 2 * halves[i, :, 1],
+                                    2 * halves[i, :, 0]) for i in range(2)]
+    polygon = np.asarray(geometry.convex_overlap(corners[0], corners[1]))
+    shrunk = [geometry.box_corners(centres[i, :, 0], centres[i, :, 1], headings[i], 2 * halves[i, :, 1] - 2e-4,
+                                   2 * halves[i, :, 0] - 2e-4) for i in range(2)]
+    grown = [geometry.box_corners(centres[i, :, 0], centres[i, :, 1], headings[i], 2 * halves[i, :, 1] + 2e-4,
+                                  2 * halves[i, :, 0] + 2e-4) for i in range(2)]
+    clear = np.asarray(geometry.convex_overlap(*shrunk)) == np.asarray(geometry.convex_overlap(*grown))
+    assert 0.2 < polygon.mean() < 0.6 and clear.mean() > 0.99
+    np.testing.assert_array_equal(fast[clear], polygon[clear])
+
+
 def with_spare_lane_row(s: dict) -> dict:
     """The scene with one more, empty lane row: the lane set does not fill its slots, so it is the complete map within
     ``map_radius`` (a full set may be a crop that dropped farther lanes; see ``rewards`` *Map coverage*)."""

@@ -206,6 +206,11 @@ def _perp(u: Array) -> Array:
 def boxes_overlap(c1: Array, u1: Array, half1: Array, c2: Array, u2: Array, half2: Array) -> Array:
     """Separating-axis test of two oriented rectangles (broadcasting over leading axes).
 
+    The four candidate axes are each box's length and width directions. Projected on box 1's axes, box 2's radius
+    is h_len |cos a| + h_wid |sin a| (and swapped for the width axis), a the relative heading, and vice versa; so
+    the test needs only cos a = u1.u2 and sin a = u1 x u2. Computed component-wise: on CPU, XLA is several times
+    faster without a trailing axis of size 2.
+
     Args:
         c1, c2: [..., 2] centres.
         u1, u2: [..., 2] unit heading (length axis) vectors.
@@ -214,14 +219,15 @@ def boxes_overlap(c1: Array, u1: Array, half1: Array, c2: Array, u2: Array, half
     Returns:
         [...] bool, True where the boxes overlap (touching counts as overlap).
     """
-    v1, v2 = _perp(u1), _perp(u2)
-    d = c2 - c1
-    overlap = jnp.ones(d.shape[:-1], bool)
-    for axis in (u1, v1, u2, v2):
-        r1 = half1[..., 0] * jnp.abs(jnp.sum(u1 * axis, -1)) + half1[..., 1] * jnp.abs(jnp.sum(v1 * axis, -1))
-        r2 = half2[..., 0] * jnp.abs(jnp.sum(u2 * axis, -1)) + half2[..., 1] * jnp.abs(jnp.sum(v2 * axis, -1))
-        overlap = overlap & (jnp.abs(jnp.sum(d * axis, -1)) <= r1 + r2)
-    return overlap
+    dx, dy = c2[..., 0] - c1[..., 0], c2[..., 1] - c1[..., 1]
+    u1x, u1y, u2x, u2y = u1[..., 0], u1[..., 1], u2[..., 0], u2[..., 1]
+    len1, wid1, len2, wid2 = half1[..., 0], half1[..., 1], half2[..., 0], half2[..., 1]
+    cos_a = jnp.abs(u1x * u2x + u1y * u2y)
+    sin_a = jnp.abs(u1x * u2y - u1y * u2x)
+    return ((jnp.abs(dx * u1x + dy * u1y) <= len1 + len2 * cos_a + wid2 * sin_a)
+            & (jnp.abs(dy * u1x - dx * u1y) <= wid1 + len2 * sin_a + wid2 * cos_a)
+            & (jnp.abs(dx * u2x + dy * u2y) <= len2 + len1 * cos_a + wid1 * sin_a)
+            & (jnp.abs(dy * u2x - dx * u2y) <= wid2 + len1 * sin_a + wid1 * cos_a))
 
 
 def _neighbor_states(scene: Mapping[str, Array], dtype) -> tuple[Array, Array, Array, Array]:
@@ -301,9 +307,9 @@ def following_distance(plan, scene, s: RewardSettings) -> MetricResult:
     """Average bumper-to-bumper gap to the in-lane lead, capped at D (see the module docstring)."""
     centre, u = _ego_boxes(plan, s)
     n_centre, _, n_size, present = _neighbor_states(scene, plan.dtype)
-    d = n_centre - centre[None]
-    lon = jnp.sum(d * u[None], -1)
-    lat = jnp.sum(d * _perp(u)[None], -1)
+    dx, dy = n_centre[..., 0] - centre[None, :, 0], n_centre[..., 1] - centre[None, :, 1]  # component-wise: faster
+    lon = dx * u[None, :, 0] + dy * u[None, :, 1]
+    lat = dy * u[None, :, 0] - dx * u[None, :, 1]
     gap = lon - 0.5 * s.ego_length - 0.5 * n_size[:, None, 0]
     lead = present & (lon > 0) & (jnp.abs(lat) < s.lane_half_width) & (gap < s.max_following_distance)
     step_gap = jnp.min(jnp.where(lead, jnp.maximum(gap, 0.0), s.max_following_distance), axis=0)
