@@ -24,20 +24,13 @@ import json
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from experiments import distributed_flags
 from mdiff_jax.host_memory import retain_freed_memory
-from mdiff_jax.training import distributed
 from mdiff_jax.training.console import quiet_libraries
 from mdiff_jax.training.pretrain import train_and_evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "experiment config file", lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "run directory (resumed if it holds checkpoints)")
-_COORDINATOR = flags.DEFINE_string("coordinator_address", None,
-                                   "HOST:PORT of process 0's coordinator, the same on every process")
-_NUM_PROCESSES = flags.DEFINE_integer("num_processes", None, "number of processes training together")
-_PROCESS_ID = flags.DEFINE_integer("process_id", None, "this process's index, 0 .. num_processes - 1")
-_AUTO = flags.DEFINE_bool("auto_distributed", True,
-                          "without the three flags above, start JAX's distributed runtime where a multi-process "
-                          "launch is detected (SLURM, Open MPI, multi-host Cloud TPU); otherwise one process")
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -47,7 +40,7 @@ def main(argv):
     retain_freed_memory()  # before JAX starts its threads: no per-step page faults (mdiff_jax.host_memory)
     quiet_libraries()
     # Before any JAX computation: the runtime decides which devices this process sees.
-    distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value, auto_detect=_AUTO.value)
+    distributed_flags.initialize()
     summary = train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     print(json.dumps(summary, sort_keys=True))
 

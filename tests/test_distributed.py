@@ -1,5 +1,6 @@
 """Pre-training over two processes on JAX's distributed runtime (CPU, two devices each): equal to one process
-with four devices, and a pair resumed after one of its processes was killed equal to an uninterrupted pair."""
+with four devices, and a pair resumed after one of its processes was killed equal to an uninterrupted pair.
+Closed-loop evaluation and GRPO with their batches sharded over four devices of one process: equal to one device."""
 
 from __future__ import annotations
 
@@ -283,3 +284,142 @@ def test_closed_loop_evaluation_sharded_over_devices_equals_one_device():
     # Means over a float32 rollout (mean_speed ~25 m/s): equal to float32 precision.
     for column, value in one["strategies"]["base"].items():
         assert sharded["strategies"]["base"][column] == pytest.approx(value, rel=1e-5, abs=1e-6), column
+
+
+
+# GRPO of one head (the micro run's settings of tests/test_grpo_run.py) for 3 steps of 4 scenes, G 4, two updates a
+# step; on four devices one scene and its group per device. One process with several devices first asks for a batch
+# of 6. Arguments: init, workdir [, coordinator address, number of processes, process id].
+_GRPO_SCRIPT = r"""
+import json, logging, sys
+import jax
+logging.basicConfig(level=logging.INFO)
+sys.path.insert(0, "tests")
+from mdiff_jax.training import distributed
+
+init, workdir, *cluster = sys.argv[1:]
+if cluster:
+    distributed.initialize(cluster[0], int(cluster[1]), int(cluster[2]))
+from test_grpo_run import _grpo_config
+from mdiff_jax.rl import grpo
+from mdiff_jax.training.grpo_run import run_grpo
+
+out = {}
+if jax.process_count() == 1 and jax.device_count() > 1:
+    uneven = _grpo_config("aggressive")
+    uneven.train.batch_size = 6
+    try:
+        run_grpo(uneven, init, workdir + "_uneven")
+    except ValueError as e:
+        out["uneven"] = str(e)
+config = _grpo_config("aggressive")
+config.train.batch_size = 4
+config.train.checkpoint_every = 3
+config.eval.num_scenes = config.eval.batch_size = 2
+summary = run_grpo(config, init, workdir)
+out.update(num_devices=summary.get("num_devices"), params_sha256=summary["params_sha256"],
+           programs=grpo.grpo_step._cache_size())
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def grpo_heads(tmp_path_factory):
+    """A random-weights micro run with synthetic scenes, transferred to a base and an aggressive head; two sampler
+    steps, so each GRPO program compiles in seconds."""
+    from mdiff_jax.model import network
+    from mdiff_jax.training import run_dir
+    from mdiff_jax.training.pretrain import prepare_data
+
+    root = tmp_path_factory.mktemp("grpo_heads")
+    config = _micro_config()
+    config.data.num_synthetic = 8
+    config.diffusion.num_steps = 2
+    prepare_data(config, root / "pre")
+    run_dir.write_params_run(root / "pre", config, network.random_params(config, 0))
+    run_dir.transfer_heads(root / "pre", root / "heads", ["base", "aggressive"])
+    return root / "heads"
+
+
+def _grpo_run(init: Path, workdir: Path, devices: int) -> dict:
+    result = subprocess.run([sys.executable, "-c", _GRPO_SCRIPT, str(init), str(workdir)], cwd=ROOT,
+                            env=_env(devices), capture_output=True, text=True, timeout=TIMEOUT)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"is split over {devices} devices" in result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _named_leaves(tree) -> dict:
+    import jax
+
+    return {jax.tree_util.keystr(p): np.asarray(v) for p, v in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+@pytest.fixture(scope="module")
+def grpo_four(tmp_path_factory, grpo_heads):
+    """GRPO in one process with four devices: (workdir, what it printed)."""
+    workdir = tmp_path_factory.mktemp("grpo_four") / "four"
+    return workdir, _grpo_run(grpo_heads, workdir, 4)
+
+
+def _compare_grpo_runs(sharded: Path, one: Path, init: Path) -> None:
+    """The trained head within 1e-5 and the step metrics within rounding of each other; every other leaf bitwise."""
+    from mdiff_jax.training import run_dir
+
+    # The programs differ in rounding only: rollouts of 1 scene per device instead of 4 round their float32 matmuls
+    # differently, and the head's gradient is summed over devices (and processes) in another order. Four devices
+    # against one, the reward terms differ by < 4e-6 relative (measured): rel 1e-4. kl_old sums squared gaps of 16
+    # coordinates over sigma_MC at its 0.01 floor, which amplifies them (< 5e-5 measured): rel 3e-4. The clip and
+    # degenerate fractions count samples, none of them within rounding of the clip boundary or the degenerate
+    # threshold: equal. (Advantages of near-constant groups amplify the rounding by mean / std: not compared.)
+    records = {run: [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+               for run in (sharded, one)}
+    assert [r["step"] for r in records[sharded]] == [r["step"] for r in records[one]] == [1, 2, 3]
+    for got, want in zip(records[sharded], records[one]):
+        for key in ("reward_mean", "reward_std", "reward/velocity_mean"):
+            assert got[key] == pytest.approx(want[key], rel=1e-4), (got["step"], key)
+        assert got["kl_old"] == pytest.approx(want["kl_old"], rel=3e-4), got["step"]
+        for key in ("clip_fraction", "clip_fraction_mean", "degenerate_fraction", "ratio_dev_first"):
+            assert got[key] == want[key], (got["step"], key)
+
+    # The trained head: the rounding above moves it by < 3e-7 (measured), 30 times below atol 1e-5, while the 3 steps
+    # move it by > 1e-4 (measured 2e-3), so a gradient reduced over a part of the batch would miss it. Every other
+    # leaf is passed through: bitwise.
+    (got_state, _), (want_state, _), (init_state, _) = (run_dir.load_state_tree(d) for d in (sharded, one, init))
+    head = "['decoder']['heads']['aggressive']"
+    for tree in ("params", "ema_params"):
+        got, before = _named_leaves(got_state[tree]), _named_leaves(init_state[tree])
+        moved = 0.0
+        for path, want in _named_leaves(want_state[tree]).items():
+            if path.startswith(head):
+                np.testing.assert_allclose(got[path], want, rtol=0, atol=1e-5, err_msg=path)
+                moved = max(moved, float(np.abs(want - before[path]).max()))
+            else:
+                assert got[path].tobytes() == want.tobytes(), path
+        assert moved > 1e-4, tree
+
+
+def test_grpo_sharded_over_devices_equals_one_device(tmp_path, grpo_heads, grpo_four):
+    four, sharded = grpo_four
+    one = _grpo_run(grpo_heads, tmp_path / "one", 1)
+    assert (sharded["num_devices"], one["num_devices"]) == (4, 1)
+    # The step's state comes back replicated as it went in (also after the old-policy sync): one program.
+    assert sharded["programs"] == one["programs"] == 1
+    assert "train.batch_size=6" in sharded["uneven"] and "4 devices" in sharded["uneven"]
+    assert not (four.parent / "four_uneven").exists()
+    _compare_grpo_runs(four, tmp_path / "one", grpo_heads)
+
+
+@multiprocess
+def test_grpo_two_processes_train_as_one_process_with_as_many_devices(tmp_path, grpo_heads, grpo_four):
+    logs, address = tmp_path / "logs", f"localhost:{_free_port()}"
+    logs.mkdir()
+    procs = [subprocess.Popen([sys.executable, "-c", _GRPO_SCRIPT, str(grpo_heads), str(tmp_path / "pair"), address,
+                               "2", str(i)], cwd=ROOT, env=_env(2), stdout=(logs / f"{i}.out").open("w"),
+                              stderr=(logs / f"{i}.err").open("w")) for i in range(2)]
+    printed = _finish_pair(procs, logs)
+    summary = json.loads((tmp_path / "pair" / "summary.json").read_text())
+    assert (summary["num_processes"], summary["num_devices"], printed[0]["num_devices"]) == (2, 4, 4)
+    assert printed[0]["params_sha256"] == printed[1]["params_sha256"] == summary["params_sha256"]
+    assert printed[1]["num_devices"] is None  # process 1 wrote no summary
+    _compare_grpo_runs(tmp_path / "pair", grpo_four[0], grpo_heads)

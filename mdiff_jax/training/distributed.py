@@ -9,6 +9,11 @@ Everything else stays one plain process: ``jax.distributed.initialize()`` with n
 
 After :func:`initialize`, ``jax.devices()`` lists the devices of every process and one jitted step runs over all
 of them; :func:`is_primary` picks the process that writes logs and summaries.
+
+Data parallelism, as pre-training and GRPO use it: a 1-D mesh over every device (:func:`data_mesh`, axis
+``data``), each batch split over it on its leading axis (:func:`batch_sharding`, :func:`batch_putter`; with several
+processes each feeds its :func:`local_rows`) and the train state replicated (:func:`put_replicated`); XLA inserts
+the reductions over the batch.
 """
 
 from __future__ import annotations
@@ -16,6 +21,10 @@ from __future__ import annotations
 import logging
 
 import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+DATA_AXIS = "data"
 
 # JAX's cluster environments that announce a multi-process launch by themselves. Kubernetes (any pod sets
 # KUBERNETES_SERVICE_HOST, single-process ones too) and mpi4py (opt-in in JAX) are left to explicit arguments.
@@ -79,6 +88,17 @@ def _use_cpu_collectives() -> None:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
 
 
+def compiled_together(jitted, *args, name: str, **static):
+    """``jitted`` compiled for ``args`` (and its ``static`` keyword arguments), once every process has compiled it.
+
+    Processes compile at different speeds (one may find the program in a compilation cache), and the first
+    all-reduce gives a late peer only 30 s on CPU (gloo); the barrier waits as long as compiling takes.
+    """
+    compiled = jitted.lower(*args, **static).compile()
+    barrier(name)
+    return compiled
+
+
 def is_primary() -> bool:
     """True on the process that writes metrics, logs and summaries (process 0)."""
     return jax.process_index() == 0
@@ -110,3 +130,65 @@ def barrier(name: str, timeout_s: int = BARRIER_TIMEOUT_S) -> None:
         multihost_utils.sync_global_devices(name)
         return
     client.wait_at_barrier(f"mdiff_jax:{name}:{_barriers}", timeout_in_ms=int(timeout_s * 1000))
+
+
+def data_mesh() -> Mesh:
+    """A 1-D mesh over every device, axis ``data``.
+
+    With several processes the devices are ordered by process, so each process's devices hold one contiguous
+    block of rows of a batch (:func:`local_rows`).
+    """
+    if jax.process_count() == 1:
+        return Mesh(np.array(jax.local_devices()), (DATA_AXIS,))
+    return Mesh(np.array(sorted(jax.devices(), key=lambda d: (d.process_index, d.id))), (DATA_AXIS,))
+
+
+def batch_sharding(mesh: Mesh, global_batch: int, field: str) -> NamedSharding:
+    """A batch of ``global_batch`` rows split over ``mesh`` on its leading axis.
+
+    Raises:
+        ValueError: naming the config ``field`` that sets the batch, when its rows do not divide over the devices
+            (padding would change the step's means).
+    """
+    if global_batch % mesh.size:
+        raise ValueError(f"{field}={global_batch} is not divisible by the {mesh.size} devices it is sharded over: "
+                         f"use a multiple of {mesh.size}")
+    return NamedSharding(mesh, PartitionSpec(DATA_AXIS))
+
+
+def replicated_sharding(mesh: Mesh) -> NamedSharding:
+    """Every device of ``mesh`` holds the whole array (the train state)."""
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def local_rows(sharding: NamedSharding, global_batch: int) -> tuple[int, int]:
+    """``(lo, hi)``: the rows of a global batch that this process's devices hold under ``sharding``."""
+    spans = sorted({index[0].indices(global_batch)[:2]
+                    for index in sharding.addressable_devices_indices_map((global_batch,)).values()})
+    if any(a[1] != b[0] for a, b in zip(spans, spans[1:])):
+        raise ValueError(f"this process's devices hold rows {spans} of a batch: not one contiguous block")
+    return spans[0][0], spans[-1][1]
+
+
+def batch_putter(sharding: NamedSharding, global_batch: int):
+    """``put(local_batch) -> global batch``: one process places the whole batch; with several processes each
+    contributes its rows (:func:`local_rows`) to one global array."""
+    if jax.process_count() == 1:
+        return lambda batch: jax.device_put(batch, sharding)
+
+    def put(batch):
+        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(
+            sharding, x, (global_batch, *x.shape[1:])), batch)
+
+    return put
+
+
+def put_replicated(tree, sharding: NamedSharding):
+    """``tree`` on every device of ``sharding``. With several processes from host copies: a single-device array of
+    this process cannot be placed on other processes' devices, and the values are the same everywhere."""
+    return jax.device_put(tree if jax.process_count() == 1 else to_host(tree), sharding)
+
+
+def to_host(tree):
+    """A host copy of a pytree (a real copy: on CPU a donated device buffer may be reused under a view)."""
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)

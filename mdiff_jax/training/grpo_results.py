@@ -80,15 +80,17 @@ def record_result(workdir: Path, result: dict) -> dict:
 
 
 def run_summary(config, strategies, results: dict, saved: dict, *, init_step: int, epoch_steps: int,
-                started: float, resumed_from_step: int | None) -> dict:
+                started: float, resumed_from_step: int | None, num_devices: int, num_processes: int) -> dict:
     """``summary.json``'s dict: every strategy's result and the run's figures (``saved``: the final checkpoint,
-    ``started``: the run's ``time.perf_counter()`` at its start)."""
+    ``started``: the run's ``time.perf_counter()`` at its start, ``num_devices``: what each batch was split over, by
+    ``num_processes``)."""
     summary = {
         "strategy": config.strategy, "strategies": {s: results[s] for s in strategies}, "init": config.init,
         "init_step": int(init_step), "init_from": config.init_from, "steps": int(saved["step"]),
         "policy_epoch_steps": epoch_steps, "updates_per_batch": int(config.grpo.get("updates_per_batch", 1)),
         "params_sha256": ckpt.tree_sha256(saved["ema_params"], saved["params"]),
         "wall_s": time.perf_counter() - started, "resumed_from_step": resumed_from_step,
+        "num_devices": int(num_devices), "num_processes": int(num_processes),
     }
     if len(strategies) == 1:  # a one-head run also has that head's figures at the top level
         summary.update({k: v for k, v in results[strategies[0]].items() if k != "strategy"})

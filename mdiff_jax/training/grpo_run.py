@@ -27,6 +27,11 @@ blocks), ``init.json``, ``checkpoints/<global step>/state`` (the tree of :mod:`m
 ratio statistics, clip fraction, ``kl_old``, ``kl_ref``), ``results/<strategy>.json`` (written when a strategy is
 done) and ``summary.json`` (all strategies; :mod:`mdiff_jax.training.grpo_results`).
 
+Data parallelism: each batch's scenes, each with its G group members, are split over a 1-D mesh of every device
+(:func:`mdiff_jax.training.distributed.data_mesh`); the step's state is replicated and XLA inserts the reductions
+over the batch. A group never spans two devices, so its advantages are the one-device ones. With several processes
+each reads its rows of every batch and all save the checkpoints together; process 0 alone writes the records.
+
 Head selection (a ``selection`` block with ``every`` > 0): each strategy ends with the EMA head that scored best on
 validation scenes held back from the training ones (:mod:`mdiff_jax.training.head_selection`).
 
@@ -47,21 +52,23 @@ from typing import NamedTuple
 
 import jax
 import ml_collections
-import numpy as np
+from jax.sharding import Mesh
 
 from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset
 from mdiff_jax.rl import grpo, masking
 from mdiff_jax.training import checkpoint as ckpt
-from mdiff_jax.training import run_dir
+from mdiff_jax.training import distributed
+from mdiff_jax.training.distributed import (batch_putter, batch_sharding, data_mesh, local_rows, put_replicated,
+                                            replicated_sharding, to_host)
 from mdiff_jax.training.grpo_results import (RESULTS_DIR, finished_results, held_out_result, record_result,
                                              run_summary)
 from mdiff_jax.training.grpo_run_config import (ALL, BASE, DATA_SOURCE_FIELDS, INIT_FROM, RUN_KEYS, make_run_config,
                                                 policy_epoch_steps, resolve_strategies)
-from mdiff_jax.training.grpo_state import (core_state, fresh_checkpoint, new_core_state, saved_position,
-                                           to_checkpoint, with_selected_head)
+from mdiff_jax.training.grpo_state import (core_state, fresh_checkpoint, new_core_state, restore_or_fresh,
+                                           saved_position, to_checkpoint, with_selected_head)
+from mdiff_jax.training.grpo_workdir import load_init, prepare_workdir
 from mdiff_jax.training.head_selection import fresh_selection, score_candidate, selection_record, split_validation
 from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
-from mdiff_jax.training.pretrain import prepare_data
 
 __all__ = ["ALL", "BASE", "DATA_SOURCE_FIELDS", "INIT_FROM", "RESULTS_DIR", "RUN_KEYS", "make_run_config",
            "policy_epoch_steps", "resolve_strategies", "run_grpo", "selection_record", "split_validation"]
@@ -76,8 +83,9 @@ class _Run(NamedTuple):  # what every strategy of a run shares
     eval_set: SceneDataset
     epoch_steps: int
     checkpointer: ckpt.Checkpointer
-    metrics_log: MetricsLog
+    metrics_log: MetricsLog | None  # process 0's alone
     progress: Progress
+    mesh: Mesh  # what each batch is split over (the state is replicated on it)
 
 
 def _train_strategy(run: _Run, strategy: str, index: int, core: dict, saved: dict, global_step: int,
@@ -91,21 +99,28 @@ def _train_strategy(run: _Run, strategy: str, index: int, core: dict, saved: dic
     if start >= num_steps:
         return core, saved, global_step
     every = int(config.selection.every) if "selection" in config else 0
+    core = put_replicated(core, replicated_sharding(run.mesh))
     if every and start == 0:
         fresh = fresh_selection(config, masking.get_head(core["ema_params"], strategy))
-        saved = dict(saved, selection=score_candidate(config, fresh, core, strategy, run.validation, 0))
+        saved = dict(saved, selection=_score(run, fresh, core, strategy, 0))
     t_window, examples_window = time.perf_counter(), 0
+    rows = batch_sharding(run.mesh, batch_size, "train.batch_size")
     with BatchIterator(run.train_set, batch_size, seed=int(config.seed), start=position,
-                       prefetch=config.data.prefetch, num_workers=config.data.num_workers) as batches:
+                       prefetch=config.data.prefetch, num_workers=config.data.num_workers,
+                       to_device=batch_putter(rows, batch_size), rows=local_rows(rows, batch_size)) as batches:
         for k in range(start, num_steps):
             batch, position = next(batches)
+            if k == start and jax.process_count() > 1:  # step_fn: a partial of the jitted grpo.grpo_step
+                step_fn = distributed.compiled_together(step_fn.func, core, batch, name="grpo:compiled",
+                                                        **step_fn.keywords)
             core, metrics = step_fn(core, batch)
             done, global_step = k + 1, global_step + 1
             synced = done % run.epoch_steps == 0
             if synced:
                 core = grpo.sync_old_policy(core, strategy)
             examples_window += batch_size
-            if done % int(t.log_every) == 0 or done == num_steps:  # every figure of grpo.make_grpo_step
+            log_now = done % int(t.log_every) == 0 or done == num_steps
+            if log_now and run.metrics_log is not None:  # every figure of grpo.make_grpo_step
                 metrics = {name: float(v) for name, v in jax.device_get(metrics).items()}
                 now = time.perf_counter()
                 metrics["examples_per_sec"] = examples_window / max(now - t_window, 1e-9)
@@ -116,8 +131,7 @@ def _train_strategy(run: _Run, strategy: str, index: int, core: dict, saved: dic
                     global_step, reward=metrics["reward_mean"], clip=metrics["clip_fraction"],
                     kl_old=metrics["kl_old"], kl_ref=metrics["kl_ref"], degenerate=metrics["degenerate_fraction"]))
             if every and done % every == 0:  # num_steps is a multiple of every (validated)
-                saved = dict(saved, selection=score_candidate(config, saved["selection"], core, strategy,
-                                                              run.validation, done))
+                saved = dict(saved, selection=_score(run, saved["selection"], core, strategy, done))
                 if done == num_steps:  # the strategy's result is the selected EMA head
                     core = with_selected_head(core, saved["selection"], strategy)
                     logging.info("%s: the EMA head of step %d is selected", strategy, int(saved["selection"]["step"]))
@@ -127,8 +141,17 @@ def _train_strategy(run: _Run, strategy: str, index: int, core: dict, saved: dic
     return core, saved, global_step
 
 
+def _score(run: _Run, selection: dict, core: dict, strategy: str, done: int) -> dict:
+    """:func:`score_candidate` of the EMA head on one device: from host copies, as the held-out evaluation (a state
+    replicated over several devices would have each of them plan every validation scene)."""
+    return score_candidate(run.config, selection, {"ema_params": to_host(core["ema_params"])}, strategy,
+                           run.validation, done)
+
+
 def _run_strategy(run: _Run, strategy: str, index: int, saved: dict, global_step: int) -> tuple[dict, dict, int]:
-    """Trains (or finishes) one strategy and evaluates it; returns (its result, the checkpoint tree, global step)."""
+    """Trains (or finishes) one strategy and evaluates it; returns (its result, the checkpoint tree, global step).
+
+    With several processes all of them train, process 0 alone evaluates and records (the others' result: None)."""
     t_strategy, current = time.perf_counter(), int(saved["grpo"]["strategy"])
     core = None  # trained before the checkpoint's strategy, results lost: its head in ``saved`` is final
     if index == current:
@@ -141,6 +164,9 @@ def _run_strategy(run: _Run, strategy: str, index: int, saved: dict, global_step
             saved = to_checkpoint(saved, core, index, strategy, global_step, position)
             run.checkpointer.save(global_step, saved)
     run.checkpointer.wait()
+    if not distributed.is_primary():  # process 0 evaluates and records the result meanwhile
+        distributed.barrier("grpo:result")
+        return None, saved, global_step
     logged = [r for r in run.metrics_log.read() if r.get("strategy") == strategy]
     result = held_out_result(run.config, strategy, run.init_params, saved["ema_params"], run.eval_set, logged)
     ours = int(saved["grpo"]["strategy"]) == index
@@ -148,50 +174,9 @@ def _run_strategy(run: _Run, strategy: str, index: int, saved: dict, global_step
     if "selection" in run.config and ours:
         result.update(selection_record(run.config, saved["selection"]))
     result["wall_s"] = time.perf_counter() - t_strategy
-    return record_result(run.workdir, result), saved, global_step
-
-
-def _load_init(config, init_workdir: Path, strategies) -> tuple[dict, int]:
-    """(The init checkpoint's ``config.init_from`` tree as host arrays, its step).
-
-    Raises:
-        ValueError: the checkpoint lacks a head of ``strategies``.
-    """
-    init_state, init_step = run_dir.load_state_tree(init_workdir)
-    init_params = jax.tree.map(np.asarray, init_state[config.init_from])
-    missing = [s for s in strategies if s not in init_params["decoder"]["heads"]]
-    if missing:
-        raise ValueError(f"{init_workdir}: the checkpoint has no head {missing[0]!r}")
-    return init_params, int(init_step)
-
-
-def _prepare_workdir(config, init_workdir: Path, workdir: Path, init_step: int):
-    """Checks or creates ``workdir``'s records; returns (GRPO's training scenes, validation scenes or None, held-out
-    scenes)."""
-    workdir.mkdir(parents=True, exist_ok=True)
-    run_dir.check_workdir(config, workdir, keys=RUN_KEYS)
-    run_dir.write_config(workdir, config)
-    run_dir.write_init_record(workdir, init_workdir, init_step=init_step, init_from=config.init_from)
-    data_config = ml_collections.ConfigDict({"seed": config.data_seed, "data": config.data.to_dict()})
-    run_data = prepare_data(data_config, workdir, search=run_dir.init_chain(init_workdir))
-    train_set, validation = run_data.train, None
-    if "selection" in config:
-        train_set, validation = split_validation(run_data.train, int(config.selection.validation_scenes))
-    return train_set, validation, run_data.eval
-
-
-def _restore(checkpointer: ckpt.Checkpointer, fresh: dict) -> tuple[dict, int | None]:
-    """(The latest readable checkpoint and its step), or (``fresh``, None) in a workdir without checkpoints.
-
-    Raises:
-        RuntimeError: the workdir has checkpoints, none of them readable.
-    """
-    if checkpointer.latest_step() is None:
-        return fresh, None
-    restored = checkpointer.restore(fresh)
-    if restored is None:
-        raise RuntimeError(f"{checkpointer.directory}: no checkpoint could be restored")
-    return restored
+    result = record_result(run.workdir, result)
+    distributed.barrier("grpo:result")
+    return result, saved, global_step
 
 
 def _remaining_steps(strategies, results: dict, saved: dict, num_steps: int) -> int:
@@ -204,19 +189,23 @@ def _remaining_steps(strategies, results: dict, saved: dict, num_steps: int) -> 
 
 def run_grpo(config, init_workdir, workdir) -> dict:
     """GRPO of the heads ``config.strategy`` from the run ``init_workdir`` into ``workdir`` (resumed if it holds
-    checkpoints); returns ``summary.json``'s dict. See the module docstring."""
+    checkpoints); returns ``summary.json``'s dict (on processes other than 0: the step count and parameter hash,
+    which every process must agree on). See the module docstring."""
     workdir, init_workdir = Path(workdir), Path(init_workdir)
     config = make_run_config(config, init_workdir)
     strategies = resolve_strategies(config.strategy, config.model.strategies)
-    init_params, init_step = _load_init(config, init_workdir, strategies)
-    train_set, validation, eval_set = _prepare_workdir(config, init_workdir, workdir, init_step)
-
     t = config.train
+    mesh = data_mesh()
+    batch_sharding(mesh, int(t.batch_size), "train.batch_size")  # refused before the workdir is touched
+    init_params, init_step = load_init(config, init_workdir, strategies)
+    train_set, validation, eval_set = prepare_workdir(config, init_workdir, workdir, init_step)
+
     checkpointer = ckpt.Checkpointer(workdir, int(t.keep_checkpoints), bool(t.async_checkpoints))
-    metrics_log = MetricsLog(workdir)
-    saved, resumed_from = _restore(checkpointer, fresh_checkpoint(config, init_params, strategies))
+    metrics_log = MetricsLog(workdir) if distributed.is_primary() else None
+    saved, resumed_from = restore_or_fresh(checkpointer, fresh_checkpoint(config, init_params, strategies))
     start_step = 0 if resumed_from is None else resumed_from
-    metrics_log.truncate_after(start_step)  # lines logged after the checkpoint (or before the first one)
+    if metrics_log is not None:
+        metrics_log.truncate_after(start_step)  # lines logged after the checkpoint (or before the first one)
     if resumed_from is not None:
         logging.info("resumed from %s at step %d", checkpointer.directory / str(start_step), start_step)
     results = finished_results(workdir, strategies, None if resumed_from is None else saved, int(t.num_steps),
@@ -224,7 +213,9 @@ def run_grpo(config, init_workdir, workdir) -> dict:
     total_steps = start_step + _remaining_steps(strategies, results, saved, int(t.num_steps))
     run = _Run(config, workdir, init_params, train_set, validation, eval_set,
                policy_epoch_steps(config, len(train_set)), checkpointer, metrics_log,
-               Progress(total_steps, start_step, int(t.batch_size)))
+               Progress(total_steps, start_step, int(t.batch_size)), mesh)
+    logging.info("each batch of %d scenes (x %d group members) is split over %d devices", int(t.batch_size),
+                 int(config.grpo.group_size), mesh.size)
 
     t_start, global_step = time.perf_counter(), start_step
     for index, strategy in enumerate(strategies):
@@ -233,8 +224,13 @@ def run_grpo(config, init_workdir, workdir) -> dict:
             continue
         results[strategy], saved, global_step = _run_strategy(run, strategy, index, saved, global_step)
     checkpointer.close()
-
+    if not distributed.is_primary():
+        distributed.barrier("grpo:summary")
+        return {"process_index": jax.process_index(), "steps": int(saved["step"]),
+                "params_sha256": ckpt.tree_sha256(saved["ema_params"], saved["params"])}
     summary = run_summary(config, strategies, results, saved, init_step=init_step, epoch_steps=run.epoch_steps,
-                          started=t_start, resumed_from_step=resumed_from)
+                          started=t_start, resumed_from_step=resumed_from, num_devices=mesh.size,
+                          num_processes=jax.process_count())
     write_json_atomic(workdir / "summary.json", summary)
+    distributed.barrier("grpo:summary")
     return summary

@@ -17,8 +17,9 @@ import numpy as np
 from mdiff_jax.data.loader import DataPosition
 from mdiff_jax.model import network
 from mdiff_jax.rl import grpo, masking
+from mdiff_jax.training import checkpoint as ckpt
 from mdiff_jax.training.head_selection import fresh_selection
-from mdiff_jax.training.pretrain import to_host
+from mdiff_jax.training.distributed import to_host
 
 # The step state's trees the checkpoint holds under the same names.
 SHARED_TREES = ("params", "ema_params", "old_head", "ref_head")
@@ -92,3 +93,17 @@ def with_selected_head(core: dict, selection: dict, strategy: str) -> dict:
     """``core`` with the selection's candidate as ``strategy``'s EMA head."""
     return dict(core, ema_params=masking.replace_head(core["ema_params"], strategy,
                                                       _copy_to_device(selection["head"])))
+
+
+def restore_or_fresh(checkpointer: ckpt.Checkpointer, fresh: dict) -> tuple[dict, int | None]:
+    """(The latest readable checkpoint and its step), or (``fresh``, None) in a workdir without checkpoints.
+
+    Raises:
+        RuntimeError: the workdir has checkpoints, none of them readable.
+    """
+    if checkpointer.latest_step() is None:
+        return fresh, None
+    restored = checkpointer.restore(fresh)
+    if restored is None:
+        raise RuntimeError(f"{checkpointer.directory}: no checkpoint could be restored")
+    return restored

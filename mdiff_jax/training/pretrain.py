@@ -5,9 +5,9 @@ jitted function of (state, batch) that donates the old state. Randomness for ste
 the data order is a function of (seed, epoch), so a run interrupted at any point and resumed from its last
 checkpoint computes bit for bit what an uninterrupted run computes.
 
-Data parallelism: the batch is sharded over a 1-D mesh of all devices (axis ``data``) and the state is
-replicated; XLA inserts the gradient all-reduce. On one CPU the mesh has one device and the same code runs. With
-several processes (:mod:`mdiff_jax.training.distributed`) the mesh spans every process's devices: each process
+Data parallelism (:mod:`mdiff_jax.training.distributed`): the batch is sharded over a 1-D mesh of all devices
+(axis ``data``) and the state is replicated; XLA inserts the gradient all-reduce. On one CPU the mesh has one device
+and the same code runs. With several processes the mesh spans every process's devices: each process
 reads only its rows of each global batch (the same data order, cut by rows), every process takes part in each
 checkpoint save (orbax coordinates them), and process 0 alone writes ``config.json``, ``metrics.jsonl`` and
 ``summary.json``.
@@ -26,56 +26,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, NamedSharding
 
 from mdiff_jax.data.loader import BatchIterator, DataPosition, SceneDataset, steps_per_epoch
 from mdiff_jax.diffusion.loss import check_time_sampling
 from mdiff_jax.training import checkpoint as ckpt
 from mdiff_jax.training import distributed, objective, run_dir
+from mdiff_jax.training.distributed import (batch_putter, batch_sharding, data_mesh, local_rows, put_replicated,
+                                            replicated_sharding, to_host)
 from mdiff_jax.training.metrics import MetricsLog, Progress, write_json_atomic
 from mdiff_jax.training.optim import ema_update, make_optimizer
 from mdiff_jax.xla_options import training_compiler_options
 
 CONFIG_FILE = "config.json"
-
-
-def data_mesh() -> Mesh:
-    """A 1-D mesh over every device, axis ``data``.
-
-    With several processes the devices are ordered by process, so each process's devices hold one contiguous
-    block of rows of a batch (:func:`local_rows`).
-    """
-    if jax.process_count() == 1:
-        return Mesh(np.array(jax.local_devices()), ("data",))
-    return Mesh(np.array(sorted(jax.devices(), key=lambda d: (d.process_index, d.id))), ("data",))
-
-
-def local_rows(sharding: NamedSharding, global_batch: int) -> tuple[int, int]:
-    """``(lo, hi)``: the rows of a global batch that this process's devices hold under ``sharding``."""
-    spans = sorted({index[0].indices(global_batch)[:2]
-                    for index in sharding.addressable_devices_indices_map((global_batch,)).values()})
-    if any(a[1] != b[0] for a, b in zip(spans, spans[1:])):
-        raise ValueError(f"this process's devices hold rows {spans} of a batch: not one contiguous block")
-    return spans[0][0], spans[-1][1]
-
-
-def batch_putter(sharding: NamedSharding, global_batch: int):
-    """``put(local_batch) -> global batch``: one process places the whole batch; with several processes each
-    contributes its rows (:func:`local_rows`) to one global array."""
-    if jax.process_count() == 1:
-        return lambda batch: jax.device_put(batch, sharding)
-
-    def put(batch):
-        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(
-            sharding, x, (global_batch, *x.shape[1:])), batch)
-
-    return put
-
-
-def put_replicated(tree, sharding: NamedSharding):
-    """``tree`` on every device of ``sharding``. With several processes from host copies: a single-device array of
-    this process cannot be placed on other processes' devices, and the values are the same everywhere."""
-    return jax.device_put(tree if jax.process_count() == 1 else to_host(tree), sharding)
 
 
 def init_state(config, tx: optax.GradientTransformation, rng: jax.Array) -> dict:
@@ -188,11 +151,6 @@ def _check_workdir(config, workdir: Path) -> None:
     run_dir.check_workdir(config, workdir, keys=("model", "data", "diffusion"))
 
 
-def to_host(tree):
-    """A host copy of a pytree (a real copy: on CPU a donated device buffer may be reused under a view)."""
-    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
-
-
 def train_and_evaluate(config, workdir) -> dict:
     """Pre-trains one head, resuming from ``<workdir>/checkpoints`` if present; returns ``summary.json``'s dict
     (on processes other than 0: the step count and parameter hash, which every process must agree on)."""
@@ -205,15 +163,12 @@ def train_and_evaluate(config, workdir) -> dict:
     run_data = _prepare_shared(config, workdir)
     mesh = data_mesh()
     global_batch = config.train.batch_size
-    if global_batch % mesh.size:
-        raise ValueError(f"train.batch_size={global_batch} is not divisible by the {mesh.size} devices")
+    batch_sharding(mesh, global_batch, "train.batch_size")  # refuses a batch that does not divide over the devices
     per_epoch = steps_per_epoch(len(run_data.train), global_batch)
     if per_epoch == 0:
         raise ValueError(f"train.batch_size={global_batch} exceeds the {len(run_data.train)} training scenes")
     tx, schedule = make_optimizer(config.train, per_epoch)
-    replicated = NamedSharding(mesh, PartitionSpec())
-
-    state, restored_step = _start_state(config, tx, checkpointer, replicated)
+    state, restored_step = _start_state(config, tx, checkpointer, replicated_sharding(mesh))
     metrics_log = MetricsLog(workdir) if distributed.is_primary() else None
     if metrics_log is not None:
         # Lines of the interrupted run past its last checkpoint (all of them if it was killed before one).
@@ -286,9 +241,8 @@ def _train_loop(config, state: dict, train: SceneDataset, mesh: Mesh, checkpoint
                 metrics_log: MetricsLog | None, train_step, trained_before: float) -> tuple[dict, dict]:
     """Steps from ``state["step"]`` to ``config.train.num_steps``, logging and checkpointing on the way; returns
     the final state and the last logged metrics (empty if none was logged)."""
-    replicated = NamedSharding(mesh, PartitionSpec())
-    batch_sharding = NamedSharding(mesh, PartitionSpec("data"))
     global_batch, num_steps = config.train.batch_size, config.train.num_steps
+    replicated, rows_sharding = replicated_sharding(mesh), batch_sharding(mesh, global_batch, "train.batch_size")
     start_step = int(state["step"])
     position = DataPosition(int(state["data_position"]["epoch"]), int(state["data_position"]["index"]))
     progress = Progress(num_steps, start_step, global_batch)
@@ -296,12 +250,12 @@ def _train_loop(config, state: dict, train: SceneDataset, mesh: Mesh, checkpoint
     last_metrics: dict[str, float] = {}
     with BatchIterator(train, global_batch, seed=int(state["data_position"]["seed"]), start=position,
                        prefetch=config.data.prefetch, num_workers=config.data.num_workers,
-                       to_device=batch_putter(batch_sharding, global_batch),
-                       rows=local_rows(batch_sharding, global_batch)) as batches:
+                       to_device=batch_putter(rows_sharding, global_batch),
+                       rows=local_rows(rows_sharding, global_batch)) as batches:
         for step in range(start_step, num_steps):
             batch, position = next(batches)
             if step == start_step and jax.process_count() > 1:
-                train_step = _compiled_in_step(train_step, state, batch)
+                train_step = distributed.compiled_together(train_step, state, batch, name="pretrain:compiled")
             state, metrics = train_step(state, batch)
             # Placed like the rest of the state: an uncommitted scalar here would retrace and recompile the step.
             state["data_position"] = dict(state["data_position"], **jax.device_put(
@@ -321,17 +275,6 @@ def _train_loop(config, state: dict, train: SceneDataset, mesh: Mesh, checkpoint
             if done % config.train.checkpoint_every == 0 or done == num_steps:
                 checkpointer.save(done, to_host(state))  # on every process: orbax coordinates the write
     return state, last_metrics
-
-
-def _compiled_in_step(train_step, state: dict, batch: dict):
-    """``train_step`` compiled for these arguments, once every process has compiled it.
-
-    Processes compile at different speeds (one may find the program in a compilation cache), and the first
-    all-reduce gives a late peer only 30 s on CPU (gloo); the barrier waits as long as compiling takes.
-    """
-    compiled = train_step.lower(state, batch).compile()
-    distributed.barrier("pretrain:compiled")
-    return compiled
 
 
 def _summary(config, state: dict, run_data: RunData, metrics_log: MetricsLog, last_metrics: dict, *, wall: float,

@@ -110,8 +110,10 @@ def init_chain(workdir, max_depth: int = 16) -> list[Path]:
 
 
 def load_state_tree(workdir, step: int | None = None) -> tuple[dict, int]:
-    """The latest (or ``step``) checkpoint's state as saved, without a target structure: plain dicts of arrays.
+    """The latest (or ``step``) checkpoint's state as saved: plain dicts of host (numpy) arrays.
 
+    Restored into a target of host arrays built from the checkpoint's own metadata: without one, orbax would put
+    every array back on the device it was saved from, which another process of a multi-process run does not have.
     Enough for parameters (plain dicts already); optimizer states come back as containers, not optax types, so a
     resuming trainer restores with its own abstract state instead (:meth:`Checkpointer.restore`).
     """
@@ -124,8 +126,11 @@ def load_state_tree(workdir, step: int | None = None) -> tuple[dict, int]:
             raise FileNotFoundError(f"{directory}: no checkpoints")
         step = steps[-1]
     checkpointer = ocp.StandardCheckpointer()
+    path = directory / str(step) / STATE_ITEM
     try:
-        state = checkpointer.restore(directory / str(step) / STATE_ITEM)
+        metadata = checkpointer.metadata(path)
+        saved = dict(getattr(metadata, "item_metadata", metadata))
+        state = checkpointer.restore(path, jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), saved))
     except Exception as e:
         raise ValueError(f"{directory / str(step)}: unreadable checkpoint ({type(e).__name__}: {e})") from e
     finally:
