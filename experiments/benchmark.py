@@ -18,7 +18,8 @@ set for ``train`` as ``experiments.pretrain`` sets it). ``sim``: ``sim_seconds_p
 rollout of ``--batch`` (default 16) synthetic scenarios with the (randomly initialised) model planning at every step.
 ``grpo``: ``grpo_step_ms`` of one GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes,
 ``sampling_ms`` of the G x B rollouts alone (one call, encoder included) and ``grpo_over_sampling``, the median
-per-round ratio of the two (``mdiff_jax.rl.grpo.benchmark``). ``kernels``: each XLA:CPU kernel of
+per-round ratio of the two, and ``rewards_ms`` / ``rewards_over_sampling``: the reward terms alone on those plans
+(``mdiff_jax.rl.grpo.benchmark``). ``kernels``: each XLA:CPU kernel of
 :mod:`mdiff_jax.model.cpu_kernels` beside the plain layer it stands in for, at the config's mixer sizes and ``--batch``
 scenes (default: ``train.batch_size``, at most 32): forward and backward of the token and channel mixer Linears, the
 LayerNorm and the dropout on a lane-mixer activation (the token Linear against ``nn.Dense`` on the reference's
@@ -179,7 +180,8 @@ def benchmark_grpo(config, repeats: int, batch: int = 8, grpo_config: str | None
             "eta": float(config.grpo.eta), "trajectory_basis": config.grpo.trajectory_basis,
             "grpo_step_ms": result["grpo_step_ms"], "sampling_ms": result["sampling_ms"],
             "grpo_over_sampling": result["step_over_sampling"],
-            "grpo_over_sequential_sampling": result["step_over_sequential_sampling"]}
+            "grpo_over_sequential_sampling": result["step_over_sequential_sampling"],
+            "rewards_ms": result["rewards_ms"], "rewards_over_sampling": result["rewards_over_sampling"]}
 
 
 def _layer_gradient(module, x, weights, params=None):

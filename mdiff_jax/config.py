@@ -58,9 +58,6 @@ def model_config() -> ml_collections.ConfigDict:
     # 'kinematics': velocity, acceleration, steering and yaw rate ([4:10]; EGO_STATUS_CHANNELS in model/dit.py).
     # Reference weights load only with ''.
     c.ego_status = ""
-    # 0: the reference, whose heads output x0 directly. > 0: the heads' output F is preconditioned as
-    # x0 = c_skip x_t + c_out F (diffusion/sde.x0_skip_scalings) with this data standard deviation (model space).
-    c.x0_skip_sigma_data = 0.0
     c.cpu_kernels = False  # model/cpu_kernels.py: faster XLA:CPU steps, same params; off: plain Flax layers only
     return c
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,9 +20,10 @@ from conftest import requires_shared
 from mdiff_jax import planner
 from mdiff_jax.config import get_base_config
 from mdiff_jax.convert import load_reference_params
-from mdiff_jax.model import network
+from mdiff_jax.model import layers, network
 from mdiff_jax.model.encoder import FusionEncoder
-from mdiff_jax.model.layers import DropPath
+from mdiff_jax.model.layers import DropPath, TokenDense
+from mdiff_jax.model.mixer import mix_and_pool
 
 PARITY_TOL = 1e-4
 
@@ -403,6 +405,67 @@ def test_plan_all_strategies_is_each_heads_own_plan(params, scenes):
 
 
 # ------------------------------------------------------------------------------------------------------------
+# The tokens-first Mixer layout
+# ------------------------------------------------------------------------------------------------------------
+
+# Float32 sums of the same few hundred terms in another order: a few ulp of the largest term.
+LAYOUT_RTOL = 1e-5
+
+
+def test_token_dense_is_nn_dense_on_the_transposed_layout():
+    """TokenDense on [tokens, ...] is the reference's transpose -> nn.Dense -> transpose, values and gradients."""
+    x = jax.random.normal(jax.random.key(0), (16, 3, 5, 8))
+    params = {"kernel": jax.random.normal(jax.random.key(1), (16, 12)) / 4,
+              "bias": jax.random.normal(jax.random.key(2), (12,))}
+    weights = jax.random.normal(jax.random.key(3), (12, 3, 5, 8))
+    assert jax.tree.map(jnp.shape, TokenDense(12).init(jax.random.key(0), x)["params"]) == \
+        jax.tree.map(jnp.shape, params)
+
+    def ours(x, p):
+        return TokenDense(12).apply({"params": p}, x)
+
+    def transposed(x, p):
+        return jnp.moveaxis(nn.Dense(12).apply({"params": p}, jnp.moveaxis(x, 0, -1)), -1, 0)
+
+    np.testing.assert_allclose(ours(x, params), transposed(x, params), rtol=LAYOUT_RTOL, atol=LAYOUT_RTOL)
+    grads = [jax.grad(lambda x, p, f=f: jnp.vdot(f(x, p), weights), argnums=(0, 1))(x, params)
+             for f in (ours, transposed)]
+    for a, b in zip(*(jax.tree.leaves(g) for g in grads)):
+        np.testing.assert_allclose(a, b, rtol=LAYOUT_RTOL, atol=LAYOUT_RTOL * float(jnp.abs(b).max()))
+
+
+def test_mixer_stem_equals_the_reference_layout():
+    """mix_and_pool (tokens first) against the reference's [items, tokens, channels] Mixer written out with
+    nn.Dense and transposes, from the same parameters."""
+    class Stem(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return mix_and_pool(x, mixer_tokens=6, mixer_channels=10, block_names=["blocks_0"], dropout_rate=0.0,
+                                train=False)
+
+    x = jax.random.normal(jax.random.key(0), (2, 3, 7, 5))
+    params = Stem().init(jax.random.key(1), x)["params"]
+    params = jax.tree.map(lambda p: p + 0.1 * jnp.cos(jnp.arange(p.size).reshape(p.shape)), params)
+
+    def mlp(p, x):
+        h = layers.gelu(x @ p["fc1"]["kernel"] + p["fc1"]["bias"], approximate=False)
+        return h @ p["fc2"]["kernel"] + p["fc2"]["bias"]
+
+    def norm(p, x):
+        return layers.TorchLayerNorm().apply({"params": p}, x)
+
+    def over_tokens(p, x):
+        return jnp.swapaxes(mlp(p, jnp.swapaxes(x, -1, -2)), -1, -2)
+
+    y = over_tokens(params["token_pre_project"], mlp(params["channel_pre_project"], x))  # [2, 3, 6, 10]
+    block = params["blocks_0"]
+    y = y + over_tokens(block["tokens_mlp"], norm(block["norm1"], y))
+    y = y + mlp(block["channels_mlp"], norm(block["norm2"], y))
+    np.testing.assert_allclose(Stem().apply({"params": params}, x), y.mean(axis=-2), rtol=LAYOUT_RTOL,
+                               atol=LAYOUT_RTOL)
+
+
+# ------------------------------------------------------------------------------------------------------------
 # Training mode and the residual switch
 # ------------------------------------------------------------------------------------------------------------
 
@@ -494,35 +557,3 @@ def test_ego_status_switch(params, scenes):
     with pytest.raises(ValueError, match="ego_status must be '' or one of .*'kinematics'.*got 'speed'"):
         network.ego_status_channels("speed")
     assert network.ego_status_channels(True) == "velocity" and network.ego_status_channels(False) == ""
-
-
-def test_x0_skip_preconditions_every_head_path(params, scenes, encoded):
-    """With ``x0_skip_sigma_data`` the x0 is c_skip x_t + c_out F: against the plain network's F, for the selected
-    head, all heads at once, and a head's agent slice; at t -> 0 the skip returns x_t itself, and the K-plans-at-once
-    planner still equals each head's own plan."""
-    from mdiff_jax.diffusion.sde import VPSDE, x0_skip_scalings
-
-    skip = CFG.copy_and_resolve_references()
-    skip.model.x0_skip_sigma_data = 0.5
-    x_t, t = noisy_trajectories(), jnp.array([0.02, 0.7])
-    cond = condition_jit(params, encoded)
-    c_skip, c_out = x0_skip_scalings(VPSDE(), t, 0.5)
-    c_skip, c_out = np.asarray(c_skip)[:, None, None, None], np.asarray(c_out)[:, None, None, None]
-    plain_f = np.asarray(all_heads_jit(params, cond, x_t, t))
-    expected = c_skip * np.asarray(x_t) + c_out * plain_f
-    got_all = jax.jit(lambda p: network.denoise_all_heads(p, skip, cond, x_t, t))(params)
-    np.testing.assert_allclose(np.asarray(got_all), expected, atol=1e-5)
-    got_one = jax.jit(lambda p: network.denoise(p, skip, cond, x_t, t, jnp.int32(2)))(params)
-    np.testing.assert_allclose(np.asarray(got_one), expected[2], atol=1e-5)
-    trunk = jax.jit(lambda p: network.trunk_forward(p, skip, cond, x_t, t))(params)
-    ego_only = network.apply_head(params["decoder"]["heads"]["base"], trunk.agents(0, 1))
-    np.testing.assert_allclose(np.asarray(ego_only), expected[0][:, :1], atol=1e-5)
-    near_zero = jax.jit(lambda p: network.denoise(p, skip, cond, x_t, jnp.full((2,), 1e-7), 0))(params)
-    np.testing.assert_allclose(np.asarray(near_zero), np.asarray(x_t), atol=1e-3)
-    assert np.abs(np.asarray(got_one) - np.asarray(denoise_jit(params, cond, x_t, t, jnp.int32(2)))).max() > 0.1
-
-    rng = jax.random.key(4)
-    one_by_one = np.stack([np.asarray(jax.jit(functools.partial(planner.plan, config=skip))(
-        params, scenes, jnp.int32(sid), rng)) for sid in range(K)])
-    together = np.asarray(jax.jit(functools.partial(planner.plan_all_strategies, config=skip))(params, scenes, rng))
-    np.testing.assert_allclose(together, one_by_one, atol=5e-4)

@@ -88,19 +88,6 @@ class VPSDE:
         return tmp / (jnp.sqrt(delta) + self.beta_min) / (self.beta_max - self.beta_min)
 
 
-def x0_skip_scalings(sde: VPSDE, t: Array, sigma_data: float) -> tuple[Array, Array]:
-    """(c_skip, c_out) of the preconditioned x0 predictor x0_hat = c_skip x_t + c_out F(x_t, t).
-
-    EDM's (Karras et al. 2022, Eq. 7 and Table 1) coefficients in VP form, for data of standard deviation
-    ``sigma_data``: c_skip = alpha sigma_d^2 / (alpha^2 sigma_d^2 + sigma^2), c_out = sigma sigma_d /
-    sqrt(alpha^2 sigma_d^2 + sigma^2). c_skip x_t is the best linear guess of x0 from x_t alone, so at small t the
-    network adds a correction of size sigma instead of re-deriving the whole plan through its token bottleneck.
-    """
-    alpha, sigma = sde.alpha_sigma(t)
-    total = alpha**2 * sigma_data**2 + sigma**2
-    return alpha * sigma_data**2 / total, sigma * sigma_data / jnp.sqrt(total)
-
-
 def expand_time(t: Array, x: Array) -> Array:
     """Reshapes a per-sample time/coefficient [B] (or a scalar) to broadcast against x [B, ...]."""
     t = jnp.asarray(t)

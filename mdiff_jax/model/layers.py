@@ -9,7 +9,9 @@ Every layer reproduces the module the reference Diffusion Planner uses (``ZhengY
 * :class:`Mlp` is ``timm.layers.Mlp`` (fc1 -> GELU -> dropout -> fc2 -> dropout);
 * :class:`MultiHeadAttention` is ``torch.nn.MultiheadAttention(batch_first=True)`` with a boolean
   ``key_padding_mask`` (True = ignore that key);
-* :class:`DropPath` is ``timm.layers.DropPath`` (per-sample residual-branch drop, survivors scaled by 1/(1-p)).
+* :class:`DropPath` is ``timm.layers.DropPath`` (per-sample residual-branch drop, survivors scaled by 1/(1-p));
+* :class:`TokenDense` is the MLP-Mixer's token-mixing ``torch.nn.Linear`` (the reference transposes, applies a
+  Linear and transposes back) on activations laid out tokens first, as one matrix product.
 
 Modules build their Dense, LayerNorm and Dropout layers from a :class:`LayerSet`: :data:`PLAIN_LAYERS` here, or
 the CPU-kernel twins of :mod:`mdiff_jax.model.cpu_kernels` (same parameters, same values up to float32 rounding)
@@ -17,7 +19,8 @@ when ``config.model.cpu_kernels`` is on.
 
 Dropout convention for the whole model: modules take ``train: bool``; with ``train=True`` and a rate > 0 they draw
 from the ``'dropout'`` rng collection; with ``train=False`` they are the identity, so evaluation is deterministic and
-needs no rng (``shared/design/reference_architecture.md`` section 4).
+needs no rng (``shared/design/reference_architecture.md`` section 4). The ``'dropout'`` keys are counter-hash keys
+(:func:`mdiff_jax.model.dropout_prng.dropout_key`), which draw the masks several times faster than threefry on CPU.
 """
 
 from __future__ import annotations
@@ -41,6 +44,25 @@ zeros = nn.initializers.zeros
 
 # torch.nn.LayerNorm(d): mean, then the mean square of the centred input (use_fast_variance=False), as PyTorch.
 TorchLayerNorm = functools.partial(nn.LayerNorm, epsilon=LAYER_NORM_EPS, use_fast_variance=False)
+
+
+class TokenDense(nn.Module):
+    """``nn.Dense(features)`` applied to the leading axis of x [tokens, ...]: out[j, ...] = sum_i kernel[i, j]
+    x[i, ...] + bias[j].
+
+    The MLP-Mixer's token-mixing Linear with the tokens laid out first, so that it is one 2-D matrix product
+    kernel^T @ x[tokens, rest] with no transpose around it (on XLA:CPU the weight gradient of a 2-D product is much
+    cheaper than that of a batched one). Parameters as ``nn.Dense``: ``kernel`` [tokens, features], ``bias``.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (x.shape[0], self.features))
+        bias = self.param("bias", zeros, (self.features,))
+        out = kernel.T @ x.reshape(x.shape[0], -1) + bias[:, None]
+        return out.reshape((self.features,) + x.shape[1:])
 
 
 class LayerSet(NamedTuple):
@@ -74,14 +96,16 @@ def gelu(x: jax.Array, *, approximate: bool) -> jax.Array:
 
 
 class Mlp(nn.Module):
-    """``timm.layers.Mlp``: fc1 -> GELU -> Dropout(p) -> fc2 -> Dropout(p) on the last axis.
+    """``timm.layers.Mlp``: fc1 -> GELU -> Dropout(p) -> fc2 -> Dropout(p) on the last axis, or on the leading
+    axis with ``over_tokens`` (the Mixer's token Mlp, its Linears :class:`TokenDense`).
 
     Attributes:
         hidden_features: Width of fc1.
         out_features: Width of fc2.
         approximate_gelu: False for exact (erf) GELU, True for the tanh approximation.
         dropout_rate: timm's ``drop``, applied after the activation and again after fc2.
-        layer_set: Where the Dense and Dropout layers come from.
+        layer_set: Where the Dense (on the last axis) and Dropout layers come from.
+        over_tokens: Map the leading axis instead of the last one.
     """
 
     hidden_features: int
@@ -89,14 +113,21 @@ class Mlp(nn.Module):
     approximate_gelu: bool = False
     dropout_rate: float = 0.0
     layer_set: LayerSet = PLAIN_LAYERS
+    over_tokens: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         layers = self.layer_set
-        x = gelu(layers.Dense(self.hidden_features, name="fc1")(x), approximate=self.approximate_gelu)
+        dense = TokenDense if self.over_tokens else layers.Dense
+        row_shape = None if self.over_tokens else x.shape[:-1]
+        if row_shape is not None:
+            # As rows [N, features]: XLA:CPU takes the weight gradient of a 2-D product ~1.5x faster than that of a
+            # batched one (its contraction over all leading axes).
+            x = x.reshape(-1, x.shape[-1])
+        x = gelu(dense(self.hidden_features, name="fc1")(x), approximate=self.approximate_gelu)
         x = layers.Dropout(self.dropout_rate)(x, deterministic=not train)
-        x = layers.Dense(self.out_features, name="fc2")(x)
-        return layers.Dropout(self.dropout_rate)(x, deterministic=not train)
+        x = layers.Dropout(self.dropout_rate)(dense(self.out_features, name="fc2")(x), deterministic=not train)
+        return x if row_shape is None else x.reshape(row_shape + (self.out_features,))
 
 
 class DropPath(nn.Module):

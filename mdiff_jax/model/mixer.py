@@ -1,5 +1,10 @@
 """MLP-Mixer pieces of the reference encoders (``model/module/mixer.py`` and the shared stem of
 ``AgentFusionEncoder``, ``LaneFusionEncoder`` and the decoder's ``RouteEncoder``).
+
+The reference lays a Mixer's activations out [items, tokens, channels] and transposes around every token Mlp. Here
+they are laid out tokens first, [tokens, items, channels]: the token Mlp is then a product over the leading axis
+(:class:`mdiff_jax.model.layers.TokenDense`) and the channel Mlp one over the last, both plain 2-D matrix products,
+and only the small stem input is transposed once. Same parameters, same values up to float32 rounding.
 """
 
 from __future__ import annotations
@@ -10,35 +15,35 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mdiff_jax.model import cpu_kernels as kernels
-from mdiff_jax.model.layers import Mlp, TorchLayerNorm
-
-
-def _over_tokens(mlp: nn.Module, x: jax.Array, train: bool) -> jax.Array:
-    """An Mlp applied along the token axis of x [..., tokens, channels] (the reference's transpose, Mlp, transpose)."""
-    return jnp.swapaxes(mlp(jnp.swapaxes(x, -1, -2), train), -1, -2)
+from mdiff_jax.model.cpu_kernels import layer_set
+from mdiff_jax.model.layers import PLAIN_LAYERS, LayerSet, Mlp
 
 
 class MixerBlock(nn.Module):
-    """``mixer.py:MixerBlock(tokens, channels, p)`` on x laid out [..., tokens, channels].
+    """``mixer.py:MixerBlock(tokens, channels, p)`` on x laid out [tokens, ..., channels].
 
-    x <- x + TokenMLP(LN1(x)^T)^T, then x <- x + ChannelMLP(LN2(x)). Both Mlps keep their input width as the hidden
-    width and use exact GELU with dropout p. The names follow the reference: ``norm1`` feeds ``tokens_mlp`` and
-    ``norm2`` feeds ``channels_mlp`` (the state_dict happens to list ``channels_mlp`` between the two norms).
+    x <- x + TokenMLP(LN1(x)) over the tokens, then x <- x + ChannelMLP(LN2(x)). Both Mlps keep their input width
+    as the hidden width and use exact GELU with dropout p. The names follow the reference: ``norm1`` feeds
+    ``tokens_mlp`` and ``norm2`` feeds ``channels_mlp`` (the state_dict happens to list ``channels_mlp`` between the
+    two norms).
 
     Attributes:
         dropout_rate: The reference's ``drop_path_rate`` argument, which is plain Mlp dropout.
+        layer_set: Where the layers come from.
     """
 
     dropout_rate: float = 0.0
+    layer_set: LayerSet = PLAIN_LAYERS
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        tokens, channels = x.shape[-2:]
-        tokens_mlp = Mlp(tokens, tokens, dropout_rate=self.dropout_rate, name="tokens_mlp")
-        x = x + _over_tokens(tokens_mlp, TorchLayerNorm(name="norm1")(x), train)
-        channels_mlp = Mlp(channels, channels, dropout_rate=self.dropout_rate, name="channels_mlp")
-        return x + channels_mlp(TorchLayerNorm(name="norm2")(x), train)
+        tokens, channels = x.shape[0], x.shape[-1]
+        layers = self.layer_set
+        tokens_mlp = Mlp(tokens, tokens, dropout_rate=self.dropout_rate, layer_set=layers, over_tokens=True,
+                         name="tokens_mlp")
+        x = x + tokens_mlp(layers.LayerNorm(name="norm1")(x), train)
+        channels_mlp = Mlp(channels, channels, dropout_rate=self.dropout_rate, layer_set=layers, name="channels_mlp")
+        return x + channels_mlp(layers.LayerNorm(name="norm2")(x), train)
 
 
 def mix_and_pool(
@@ -63,15 +68,15 @@ def mix_and_pool(
         block_names: One MixerBlock per name (the reference's ``blocks.<i>`` or ``Mixer``).
         dropout_rate: The blocks' Mlp dropout.
         train: Dropout on.
-        cpu_kernels: Use :func:`mdiff_jax.model.cpu_kernels.tokens_leading_mix_and_pool` (same parameters).
+        cpu_kernels: Build the layers from :mod:`mdiff_jax.model.cpu_kernels` (same parameters).
 
     Returns:
         [..., C], the token mean.
     """
-    if cpu_kernels:
-        return kernels.tokens_leading_mix_and_pool(x, mixer_tokens, mixer_channels, block_names, dropout_rate, train)
-    x = Mlp(mixer_channels, mixer_channels, name="channel_pre_project")(x)
-    x = _over_tokens(Mlp(mixer_tokens, mixer_tokens, name="token_pre_project"), x, train)
+    layers = layer_set(cpu_kernels)
+    x = jnp.moveaxis(x, -2, 0)  # [points, ..., features]
+    x = Mlp(mixer_channels, mixer_channels, layer_set=layers, name="channel_pre_project")(x)
+    x = Mlp(mixer_tokens, mixer_tokens, layer_set=layers, over_tokens=True, name="token_pre_project")(x)
     for name in block_names:
-        x = MixerBlock(dropout_rate, name=name)(x, train)
-    return jnp.mean(x, axis=-2)
+        x = MixerBlock(dropout_rate, layers, name=name)(x, train)
+    return jnp.mean(x, axis=0)

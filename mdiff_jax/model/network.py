@@ -21,9 +21,9 @@ All functions are jittable; ``config`` is static (close over it, or pass an ``ml
 static argument). With ``train=True`` a ``rng`` must be given; it feeds the ``'dropout'`` collection. ``train=False``
 is deterministic and exact w.r.t. the reference in eval mode. The network is an x_start (x0-prediction) model only.
 
-With ``config.model.cpu_kernels`` the modules build their layers from :mod:`mdiff_jax.model.cpu_kernels` (same
-parameter tree, same values up to float32 rounding) and dropout keys become ``unsafe_rbg`` keys; without it every
-layer is a plain Flax one.
+Dropout keys become counter-hash keys (:func:`mdiff_jax.model.dropout_prng.dropout_key`). With
+``config.model.cpu_kernels`` the modules build their layers from :mod:`mdiff_jax.model.cpu_kernels` (same
+parameter tree, same values up to float32 rounding); without it every layer is a plain Flax one.
 """
 
 from __future__ import annotations
@@ -39,9 +39,9 @@ import numpy as np
 from flax import struct, traverse_util
 
 from mdiff_jax.data.scene import MODEL_INPUT_KEYS
-from mdiff_jax.diffusion.sde import VPSDE, expand_time, x0_skip_scalings
-from mdiff_jax.model import cpu_kernels, dit
+from mdiff_jax.model import dit
 from mdiff_jax.model.dit import DiTTrunk, FinalLayer
+from mdiff_jax.model.dropout_prng import dropout_key
 from mdiff_jax.model.encoder import Encoder
 
 Params = Mapping[str, Any]
@@ -109,21 +109,15 @@ class TrunkOutput:
         features: [B, P, D] agent tokens after the last DiT block.
         condition: [B, D] adaLN condition y = route encoding + time embedding.
         cpu_kernels: Whether the heads run with :mod:`mdiff_jax.model.cpu_kernels` (static; the trunk's setting).
-        skip: [B, P, 1 + future_len, 4] c_skip x_t where the heads are preconditioned (``model.x0_skip_sigma_data``),
-            else None.
-        out_scale: [B] c_out where the heads are preconditioned, else None.
     """
 
     features: jax.Array
     condition: jax.Array
     cpu_kernels: bool = struct.field(pytree_node=False, default=False)
-    skip: Optional[jax.Array] = None
-    out_scale: Optional[jax.Array] = None
 
     def agents(self, start: int, stop: int) -> "TrunkOutput":
-        """The trunk output of agents ``start:stop`` only (features and skip; the condition is per scene)."""
-        skip = None if self.skip is None else self.skip[:, start:stop]
-        return self.replace(features=self.features[:, start:stop], skip=skip)
+        """The trunk output of agents ``start:stop`` only (the condition is per scene)."""
+        return self.replace(features=self.features[:, start:stop])
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -185,21 +179,6 @@ def ego_status_channels(value) -> str:
         raise ValueError(f"config.model.ego_status must be '' or one of {tuple(dit.EGO_STATUS_CHANNELS)}, "
                          f"got {value!r}")
     return value
-
-
-def x0_skip_sigma_data(config) -> float:
-    """``config.model.x0_skip_sigma_data``, 0 (the reference's direct x0 heads) where a config has no such field."""
-    return float(config.model.get("x0_skip_sigma_data", 0.0))
-
-
-def _preconditioning(config, x_t: jax.Array, t: jax.Array) -> dict:
-    """TrunkOutput's ``skip`` and ``out_scale`` for the x0 preconditioning (empty where it is off)."""
-    sigma_data = x0_skip_sigma_data(config)
-    if sigma_data <= 0:
-        return {}
-    sde = VPSDE.from_config(config.diffusion)
-    c_skip, c_out = x0_skip_scalings(sde, t, sigma_data)
-    return {"skip": expand_time(c_skip, x_t) * x_t, "out_scale": c_out}
 
 
 def build_trunk(config) -> DiTTrunk:
@@ -447,7 +426,7 @@ def _dropout_rngs(config, train: bool, rng: Optional[jax.Array]) -> dict:
         return {}
     if rng is None:
         raise ValueError("train=True needs an rng (dropout / DropPath)")
-    return {"dropout": cpu_kernels.dropout_key(rng) if uses_cpu_kernels(config) else rng}
+    return {"dropout": dropout_key(rng)}
 
 
 def _flatten_intermediates(tree) -> dict[str, jax.Array]:
@@ -655,13 +634,13 @@ def trunk_forward(
         y, modulations = _step_condition(params, config, cond, t, lookup=True)
     args = (x_t.reshape(batch, agents, -1), modulations, cond.cross_key_values, cond.self_attn_mask, train,
             plans_per_scene)
-    extras = dict(cpu_kernels=uses_cpu_kernels(config), **_preconditioning(config, x_t, t))
+    head_layers = dict(cpu_kernels=uses_cpu_kernels(config))
     if return_intermediates:
         features, state = trunk.apply(variables, *args, rngs=rngs, mutable=["intermediates"])
         intermediates = {**_flatten_intermediates(time_state["intermediates"]),
                          **_flatten_intermediates(state["intermediates"])}
-        return TrunkOutput(features, y, **extras), intermediates
-    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y, **extras)
+        return TrunkOutput(features, y, **head_layers), intermediates
+    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y, **head_layers)
 
 
 def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
@@ -674,16 +653,12 @@ def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
         trunk_out: :func:`trunk_forward` output.
 
     Returns:
-        x0 prediction [B, P, 1 + future_len, 4]: the head's output, or c_skip x_t + c_out times it where the trunk
-        output carries the preconditioning.
+        x0 prediction [B, P, 1 + future_len, 4].
     """
     output_dim = head_params["proj_4"]["kernel"].shape[-1]
     head = FinalLayer(output_dim, cpu_kernels=trunk_out.cpu_kernels)
     out = head.apply({"params": head_params}, trunk_out.features, trunk_out.condition)
-    out = out.reshape(out.shape[:2] + (-1, 4))
-    if trunk_out.skip is None:
-        return out
-    return trunk_out.skip + expand_time(trunk_out.out_scale, out) * out
+    return out.reshape(out.shape[:2] + (-1, 4))
 
 
 def heads_in_order(params: Params, config) -> list:

@@ -601,8 +601,9 @@ def benchmark(config, strategy: str, params, batch: Mapping[str, Array], repeats
     ``grpo_step_ms``: :func:`make_grpo_step` on ``batch`` (B scenes: one sampling pass and
     ``grpo.updates_per_batch`` updates). ``sampling_ms``: the G x B rollouts under one head in one call
     (:func:`make_group_sampler`, encode included). ``sequential_sampling_ms``: G separate calls of one B-scene
-    rollout each (G planner-like passes). The three are timed in interleaved rounds (so a busy machine slows all of
-    them alike); each figure is the median over rounds, each ratio the median of the per-round ratios.
+    rollout each (G planner-like passes). ``rewards_ms``: the strategy's reward terms on the G x B sampled plans, the
+    part of a step that is neither sampling nor update. The four are timed in interleaved rounds (so a busy machine
+    slows all of them alike); each figure is the median over rounds, each ratio the median of the per-round ratios.
     """
 
     def timed(fn):
@@ -624,10 +625,14 @@ def benchmark(config, strategy: str, params, batch: Mapping[str, Array], repeats
         box["state"], metrics = step(box["state"], batch)
         return metrics
 
+    reward_fn = rewards.make_reward_fn(config.grpo.rewards, strategy)
+    score = jax.jit(lambda x0, b: jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(ego_plans(x0), _reward_scenes(b))[0])
+    plans = sample(params, head, batch, rng)
     runs = {
         "sampling_ms": lambda: sample(params, head, batch, rng),
         "sequential_sampling_ms": lambda: [one(params, head, batch, k) for k in keys],
         "grpo_step_ms": run_step,
+        "rewards_ms": lambda: score(plans, batch),
     }
     for fn in runs.values():  # compile
         timed(fn)
@@ -639,4 +644,5 @@ def benchmark(config, strategy: str, params, batch: Mapping[str, Array], repeats
     out = {name: median([r[name] for r in rounds]) for name in runs}
     out["step_over_sampling"] = median([r["grpo_step_ms"] / r["sampling_ms"] for r in rounds])
     out["step_over_sequential_sampling"] = median([r["grpo_step_ms"] / r["sequential_sampling_ms"] for r in rounds])
+    out["rewards_over_sampling"] = median([r["rewards_ms"] / r["sampling_ms"] for r in rounds])
     return out
