@@ -3,7 +3,6 @@ r"""Speed benchmarks; one JSON line per run, medians over repeated calls.
     python -m experiments.benchmark --what=plan --config=experiments/configs/paper.py
     python -m experiments.benchmark --what=train --config=experiments/configs/paper.py
     python -m experiments.benchmark --what=grpo --config=experiments/configs/tiny.py
-    python -m experiments.benchmark --what=kernels --config=experiments/configs/tiny.py
     python -m experiments.benchmark --what=all --config=experiments/configs/tiny.py   # every figure, with the backend
 
 ``plan``: batch 1, every input slot valid, 10 solver steps: ``plan_ms`` (one strategy), ``plan_all_heads_ms`` (all
@@ -19,14 +18,7 @@ rollout of ``--batch`` (default 16) synthetic scenarios with the (randomly initi
 ``grpo``: ``grpo_step_ms`` of one GRPO step (``config.grpo``, default G = 16) on ``--batch`` (default 8) scenes,
 ``sampling_ms`` of the G x B rollouts alone (one call, encoder included) and ``grpo_over_sampling``, the median
 per-round ratio of the two, and ``rewards_ms`` / ``rewards_over_sampling``: the reward terms alone on those plans
-(``mdiff_jax.rl.grpo.benchmark``). ``kernels``: each XLA:CPU kernel of
-:mod:`mdiff_jax.model.cpu_kernels` beside the plain layer it stands in for, at the config's mixer sizes and ``--batch``
-scenes (default: ``train.batch_size``, at most 32): forward and backward of the token and channel mixer Linears, the
-LayerNorm and the dropout on a lane-mixer activation (the token Linear against ``nn.Dense`` on the reference's
-transposed layout, the transposes not counted), the whole lane mixer stem in training (layout and kernels together);
-``plain_ms``, ``kernel_ms`` and
-their ratio ``gain`` per kernel (all variants timed in turn, call by call). The whole train step with and without
-the kernels: ``--what=train --config.model.cpu_kernels=True`` / ``False``.
+(``mdiff_jax.rl.grpo.benchmark``).
 """
 
 from __future__ import annotations
@@ -34,7 +26,6 @@ from __future__ import annotations
 import json
 import time
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,20 +35,17 @@ from ml_collections import config_flags
 from mdiff_jax import flops, host_memory
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.data.scene import scene_spec
-from mdiff_jax.model import cpu_kernels, network
-from mdiff_jax.model.layers import TorchLayerNorm
-from mdiff_jax.model.mixer import mix_and_pool
+from mdiff_jax.model import network
 from mdiff_jax.planner import Planner, encode_and_condition
 from mdiff_jax.timing import interleaved_median_ms
 from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
-BENCHMARKS = ("plan", "train", "sim", "grpo", "kernels")
+BENCHMARKS = ("plan", "train", "sim", "grpo")
 _WHAT = flags.DEFINE_enum("what", "plan", [*BENCHMARKS, "all"], "what to time ('all': each in turn, a JSON line each)")
 _SIM_STEPS = flags.DEFINE_integer("sim_steps", 149, "sim: rollout length in 0.1 s steps")
 _REPEATS = flags.DEFINE_integer("repeats", 30, "timed calls (the median is reported)")
-_BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32, sim: 16, grpo: 8, kernels: the "
-                                "config's train.batch_size, at most 32)")
+_BATCH = flags.DEFINE_integer("batch", None, "batch size (plan: 1, train: 32, sim: 16, grpo: 8)")
 _GRPO_CONFIG = flags.DEFINE_string(
     "grpo_config", "experiments/configs/grpo_tiny.py", "grpo: the GRPO experiment config whose `grpo` block is "
     "timed (the group size stays the benchmark's 16); empty: the library defaults (rl.config.grpo_config)")
@@ -184,94 +172,6 @@ def benchmark_grpo(config, repeats: int, batch: int = 8, grpo_config: str | None
             "rewards_ms": result["rewards_ms"], "rewards_over_sampling": result["rewards_over_sampling"]}
 
 
-def _layer_gradient(module, x, weights, params=None):
-    """Jitted gradient w.r.t. (x, params) of sum(module(x) * weights), and its arguments."""
-    params = module.init(jax.random.key(0), x).get("params", {}) if params is None else params
-    fn = jax.jit(jax.grad(lambda x, p: jnp.vdot(module.apply({"params": p}, x), weights), argnums=(0, 1)))
-    return fn, (x, params)
-
-
-def _dropout_gradient(dropout, x, key):
-    """Jitted gradient of one training-mode dropout layer (``key`` feeds the 'dropout' stream), and its arguments."""
-    def total(x, key):
-        return jnp.sum(dropout.apply({}, x, deterministic=False, rngs={"dropout": key}))
-
-    return jax.jit(jax.grad(total)), (x, key)
-
-
-def _kernel_layer_cases(config, batch: int) -> dict:
-    """kernel name -> ((plain fn, args), (kernel fn, args)) on a lane-mixer activation [T, B x lanes, C]."""
-    tokens, channels = int(config.model.mixer_tokens), int(config.model.mixer_channels)
-    items = batch * int(config.data.lane_num)
-    rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.normal(size=(tokens, items, channels)).astype(np.float32))
-    weights = jnp.asarray(rng.normal(size=x.shape).astype(np.float32))
-    dense = {"kernel": jnp.asarray(rng.normal(size=(tokens, tokens)).astype(np.float32) / np.sqrt(tokens)),
-             "bias": jnp.zeros((tokens,), jnp.float32)}
-    leading = jax.jit(jax.grad(lambda x, p: jnp.vdot(cpu_kernels.leading_axis_dense(x, p["kernel"], p["bias"]),
-                                                        weights), argnums=(0, 1)))
-    transposed = jnp.moveaxis(x, 0, -1)  # the reference layout [B x lanes, C, T]
-    key = jax.random.key(1)
-    rate = float(config.model.encoder_drop_path_rate)
-    return {
-        "token_mixer_dense": (_layer_gradient(nn.Dense(tokens), transposed, jnp.moveaxis(weights, 0, -1), dense),
-                              (leading, (x, dense))),
-        "channel_mixer_dense": (_layer_gradient(nn.Dense(channels), x, weights),
-                                _layer_gradient(cpu_kernels.Dense(channels), x, weights)),
-        "layer_norm": (_layer_gradient(TorchLayerNorm(), x, weights),
-                       _layer_gradient(cpu_kernels.LayerNorm(), x, weights)),
-        "dropout": (_dropout_gradient(nn.Dropout(rate), x, key),
-                    _dropout_gradient(cpu_kernels.Dropout(rate), x, cpu_kernels.dropout_key(key))),
-    }
-
-
-class _LaneMixerStem(nn.Module):
-    """The lane encoder's mixer stem alone (:func:`mdiff_jax.model.mixer.mix_and_pool`)."""
-
-    tokens: int
-    channels: int
-    depth: int
-    dropout_rate: float
-    cpu_kernels: bool
-
-    @nn.compact
-    def __call__(self, lanes, train):
-        return mix_and_pool(lanes, mixer_tokens=self.tokens, mixer_channels=self.channels,
-                            block_names=[f"blocks_{i}" for i in range(self.depth)], dropout_rate=self.dropout_rate,
-                            train=train, cpu_kernels=self.cpu_kernels)
-
-
-def _stem_case(config, batch: int, kernels: bool):
-    """The lane mixer stem's parameter gradient in training, dropout on, and its arguments."""
-    d, m = config.data, config.model
-    lanes = jnp.asarray(np.random.default_rng(0).normal(size=(batch, d.lane_num, d.lane_len, 8)).astype(np.float32))
-    stem = _LaneMixerStem(int(m.mixer_tokens), int(m.mixer_channels), int(m.encoder_depth),
-                          float(m.encoder_drop_path_rate), kernels)
-    params = stem.init(jax.random.key(0), lanes, False)["params"]
-    key = cpu_kernels.dropout_key(jax.random.key(1)) if kernels else jax.random.key(1)
-
-    def loss(params, key):
-        return jnp.sum(stem.apply({"params": params}, lanes, True, rngs={"dropout": key}) ** 2)
-
-    return jax.jit(jax.grad(loss)), (params, key)
-
-
-def benchmark_kernels(config, repeats: int, batch: int) -> dict:
-    """Each CPU kernel beside its plain layer (see the module docstring); ``gain`` = plain_ms / kernel_ms."""
-    cases = _kernel_layer_cases(config, batch)
-    cases["lane_mixer_stem"] = (_stem_case(config, batch, False), _stem_case(config, batch, True))
-    functions = {}
-    for name, variants in cases.items():
-        for variant, (fn, args) in zip(("plain", "kernel"), variants):
-            functions[f"{name}/{variant}"] = lambda _, fn=fn, args=args: jax.block_until_ready(fn(*args))
-    medians = interleaved_median_ms(functions, repeats)
-    kernels = {name: {"plain_ms": medians[f"{name}/plain"], "kernel_ms": medians[f"{name}/kernel"],
-                      "gain": medians[f"{name}/plain"] / medians[f"{name}/kernel"]} for name in cases}
-    return {"what": "kernels", "batch": batch, "mixer_tokens": int(config.model.mixer_tokens),
-            "mixer_channels": int(config.model.mixer_channels), "lane_num": int(config.data.lane_num),
-            "on_cpu": jax.default_backend() == "cpu", "kernels": kernels}
-
-
 def _run(what: str, config) -> dict:
     """One benchmark's figures, tagged with the backend and device that produced them."""
     if what == "plan":
@@ -280,8 +180,6 @@ def _run(what: str, config) -> dict:
         result = benchmark_train(config, _REPEATS.value, _BATCH.value or 32)
     elif what == "grpo":
         result = benchmark_grpo(config, min(_REPEATS.value, 7), _BATCH.value or 8, _GRPO_CONFIG.value)
-    elif what == "kernels":
-        result = benchmark_kernels(config, _REPEATS.value, _BATCH.value or min(int(config.train.batch_size), 32))
     else:
         result = benchmark_sim(config, _REPEATS.value, _BATCH.value or 16, _SIM_STEPS.value)
     return {**result, "backend": jax.default_backend(), "device": jax.devices()[0].device_kind}

@@ -4,12 +4,12 @@ r"""Our benchmark beside the reference's, in alternating processes, on this mach
     python -m experiments.beside_reference --what=plan --pairs=6 --reference_python=...
 
 Each pair runs ``experiments.torch_reference`` (the reference model in PyTorch, with jemalloc preloaded where
-``--jemalloc`` exists, as the design doc's baseline ran) and ``experiments.benchmark`` (paper config, with the CPU
-kernels unless ``--nocpu_kernels``), one process each, the order swapped every pair (ABBA) so that a drift of the
-machine's speed is shared. The speed of this shared VM changes by up to 1.5x between runs minutes apart, so an
-absolute figure says little about the code; the ratio to the reference measured beside it says more. Prints one
-JSON line: each pair's medians and ratio, and the median ratio. The targets (plan 35 ms against the reference's
-~100 ms, train step 2,000 ms against ~6,300 ms with jemalloc) are ratios of 0.35 and 0.32 in these terms.
+``--jemalloc`` exists, as the design doc's baseline ran) and ``experiments.benchmark`` (paper config), one process
+each, the order swapped every pair (ABBA) so that a drift of the machine's speed is shared. The speed of this
+shared VM changes by up to 1.5x between runs minutes apart, so an absolute figure says little about the code; the
+ratio to the reference measured beside it says more. Prints one JSON line: each pair's medians and ratio, and the
+median ratio. The targets (plan 35 ms against the reference's ~100 ms, train step 2,000 ms against ~6,300 ms with
+jemalloc) are ratios of 0.35 and 0.32 in these terms.
 """
 
 from __future__ import annotations
@@ -39,7 +39,6 @@ def define_flags() -> None:
     flags.DEFINE_string("jemalloc", "/usr/lib/x86_64-linux-gnu/libjemalloc.so.2",
                         "preloaded for the reference where the file exists; empty: glibc malloc")
     flags.DEFINE_string("config", "experiments/configs/paper.py", "our benchmark's config file")
-    flags.DEFINE_bool("cpu_kernels", True, "our benchmark with config.model.cpu_kernels (the XLA:CPU kernels) on")
 
 
 def last_json_line(command: list[str], env: dict) -> dict:
@@ -87,8 +86,7 @@ def main(argv):
 
     def run_ours():
         return last_json_line([sys.executable, "-m", "experiments.benchmark", f"--what={what}",
-                               f"--config={options.config}", f"--config.model.cpu_kernels={options.cpu_kernels}",
-                               f"--repeats={our_repeats}"], dict(os.environ))
+                               f"--config={options.config}", f"--repeats={our_repeats}"], dict(os.environ))
 
     print(json.dumps(compare(what, options.pairs, run_reference, run_ours)))
 

@@ -58,7 +58,6 @@ def model_config() -> ml_collections.ConfigDict:
     # 'kinematics': velocity, acceleration, steering and yaw rate ([4:10]; EGO_STATUS_CHANNELS in model/dit.py).
     # Reference weights load only with ''.
     c.ego_status = ""
-    c.cpu_kernels = False  # model/cpu_kernels.py: faster XLA:CPU steps, same params; off: plain Flax layers only
     return c
 
 

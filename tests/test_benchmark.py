@@ -70,14 +70,3 @@ def test_matmul_flops_counts_products_through_loops_branches_and_gradients():
     assert matmul_flops(switch, 0, x, w) == one + 2 * 8 * 4 * 4
     # The gradient with respect to w alone: the forward product and one backward product (x^T g).
     assert matmul_flops(jax.grad(lambda w, x: jnp.sum(x @ w)), w, x) == 2 * one
-
-
-def test_kernel_benchmark_times_each_kernel_beside_its_plain_layer():
-    config = get_config()
-    result = benchmark.benchmark_kernels(config, repeats=1, batch=2)
-    assert set(result["kernels"]) == {"token_mixer_dense", "channel_mixer_dense", "layer_norm", "dropout",
-                                      "lane_mixer_stem"}
-    for name, r in result["kernels"].items():
-        assert r["plain_ms"] > 0 and r["kernel_ms"] > 0, name
-        assert r["gain"] == pytest.approx(r["plain_ms"] / r["kernel_ms"]), name
-    assert result["batch"] == 2 and result["mixer_tokens"] == config.model.mixer_tokens

@@ -77,7 +77,7 @@ def test_paper_config_layout_has_276_reference_keys():
     assert state["decoder.decoder.dit.t_embedder.mlp.2.weight"].shape == (192, 192)
 
 
-def test_the_name_table_is_one_to_one_and_the_cpu_kernels_change_nothing_in_it():
+def test_the_name_table_is_one_to_one():
     config = get_base_config()
     table = convert.reference_name_table(config)
     targets = [(key, part) for key, _, part in table.values()]
@@ -88,8 +88,6 @@ def test_the_name_table_is_one_to_one_and_the_cpu_kernels_change_nothing_in_it()
         "encoder.encoder.fusion.blocks.0.attn.in_proj_weight", True, 1)
     assert table[("decoder", "trunk", "t_embedder", "mlp_2", "bias")] == ("decoder.decoder.dit.t_embedder.mlp.2.bias",
                                                                          False, 0)
-    config.model.cpu_kernels = True
-    assert convert.reference_name_table(config) == table
 
 
 @pytest.mark.parametrize("nesting", ["ema_state_dict", "model"])

@@ -1,5 +1,5 @@
-"""The encoder / DiT port with plain layers: parity with the reference PyTorch model, masking semantics, heads,
-init, dropout. The CPU kernels (``config.model.cpu_kernels``) have their own tests in ``tests/test_cpu_kernels.py``.
+"""The encoder / DiT port: parity with the reference PyTorch model, masking semantics, heads,
+init, dropout.
 
 All tests share one small config (the parity fixture's: hidden 64, depths 2, 4 attention heads, 4 strategy heads)
 and a handful of jitted functions, so the file compiles each computation once.

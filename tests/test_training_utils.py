@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import jax
@@ -172,7 +173,7 @@ def test_an_equal_config_view_reuses_the_compiled_program():
 
 def test_workdir_check_accepts_fields_added_since_and_refuses_changed_ones(tmp_path):
     """A run saved before the library gained a field (here ``diffusion.guidance``, whose default is the earlier
-    behaviour) resumes; so does one saved with the other CPU-kernel choice; a changed field is refused by name."""
+    behaviour) resumes; a changed field is refused by name."""
     from mdiff_jax.config import get_base_config
     from mdiff_jax.training import run_dir
 
@@ -180,7 +181,6 @@ def test_workdir_check_accepts_fields_added_since_and_refuses_changed_ones(tmp_p
     run_dir.write_config(tmp_path, config)
     saved = json.loads((tmp_path / "config.json").read_text())
     del saved["diffusion"]["guidance"]
-    saved["model"]["cpu_kernels"] = not config.model.cpu_kernels
     (tmp_path / "config.json").write_text(json.dumps(saved))
     run_dir.check_workdir(config, tmp_path)
     config.diffusion.guidance = "collision"  # a non-default value the saved run did not have
@@ -190,3 +190,49 @@ def test_workdir_check_accepts_fields_added_since_and_refuses_changed_ones(tmp_p
     config.diffusion.num_steps = 5
     with pytest.raises(ValueError, match=r"diffusion\.num_steps"):
         run_dir.check_workdir(config, tmp_path)
+
+
+def _saved_with_model_fields(workdir, config, **fields):
+    """Writes ``config`` as a run's config.json with extra ``model`` fields (as a run made before they were
+    removed holds them)."""
+    from mdiff_jax.training import run_dir
+
+    run_dir.write_config(workdir, config)
+    saved = json.loads((workdir / "config.json").read_text())
+    saved["model"].update(fields)
+    (workdir / "config.json").write_text(json.dumps(saved))
+
+
+def test_removed_fields_at_the_current_behaviour_are_dropped_once_logged(tmp_path, caplog):
+    """A run saved with the removed ``model.x0_skip_sigma_data`` = 0 (no x0 preconditioning) and
+    ``model.cpu_kernels`` (either value: they never changed the parameters) reads and resumes without them."""
+    from mdiff_jax.config import get_base_config
+    from mdiff_jax.training import run_dir
+
+    config = get_base_config()
+    for cpu_kernels in (True, False):
+        workdir = tmp_path / str(cpu_kernels)
+        _saved_with_model_fields(workdir, config, x0_skip_sigma_data=0.0, cpu_kernels=cpu_kernels)
+        with caplog.at_level("INFO"):
+            run_dir.check_workdir(config, workdir)
+            for _ in range(2):
+                loaded = run_dir.read_config(workdir)
+        assert "x0_skip_sigma_data" not in loaded.model and "cpu_kernels" not in loaded.model
+        assert loaded.model.to_dict() == config.model.to_dict()
+        for field in ("model.x0_skip_sigma_data", "model.cpu_kernels"):
+            logged = [r for r in caplog.records if field in r.getMessage() and str(workdir) in r.getMessage()]
+            assert len(logged) == 1 and logged[0].levelname == "INFO", field
+
+
+def test_a_removed_field_at_another_value_is_refused_naming_file_field_and_value(tmp_path):
+    """A run trained with x0 preconditioning (sigma_data 0.5) computes something this code cannot: reading it,
+    resuming it and loading its model all stop with the file, the field and the value."""
+    from mdiff_jax.config import get_base_config
+    from mdiff_jax.training import run_dir
+
+    config = get_base_config()
+    _saved_with_model_fields(tmp_path, config, x0_skip_sigma_data=0.5, cpu_kernels=True)
+    message = re.escape(f"{tmp_path / 'config.json'}: model.x0_skip_sigma_data = 0.5")
+    for load in (run_dir.read_config, lambda w: run_dir.check_workdir(config, w), run_dir.load_model):
+        with pytest.raises(ValueError, match=message):
+            load(tmp_path)

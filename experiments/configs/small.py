@@ -17,7 +17,6 @@ def get_config():
     # As `tiny` (its comments say why): the ego's velocity as an input, its loss weighed 10x, the nearest 40 lanes
     # and 16 neighbours, no state augmentation, a 100-step EMA horizon.
     c.model.ego_status = "velocity"
-    c.model.cpu_kernels = True  # a CPU config: the XLA:CPU kernels of model/cpu_kernels.py
     c.diffusion.alpha_planning_loss = 10.0
     c.data.lane_num = 40
     c.data.agent_num = 16

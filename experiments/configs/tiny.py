@@ -23,7 +23,6 @@ def get_config():
     # scenes say too little about the ego's own speed: without it, 2,000 steps give ADE 6.84 m against constant
     # velocity's 6.49 m on 500 held-out scenes; with it, 1,000 steps give 4.56 m.
     c.model.ego_status = "velocity"
-    c.model.cpu_kernels = True  # a CPU config: the XLA:CPU kernels of model/cpu_kernels.py
     # L = L_neighbor + 10 L_ego (the reference weighs them 1:1). With 1:1 the tiny model spends its width on the ten
     # neighbours' futures: its plans start 1.7 m from where the car is and the comfortable head cannot learn to
     # smooth them. 10:1 gives ADE 3.75 m (against 4.34), starts 0.7 m off, and comfortable GRPO then lowers the jerk.

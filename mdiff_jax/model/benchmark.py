@@ -1,4 +1,4 @@
-r"""CPU latency of the model's pieces at batch 1: ``python -m mdiff_jax.model.benchmark [--rounds=10] [--cpu_kernels]``.
+r"""CPU latency of the model's pieces at batch 1: ``python -m mdiff_jax.model.benchmark [--rounds=10]``.
 
 Times (ms, jit-compiled, ``block_until_ready``) the encoder, the per-plan condition, one denoiser call (traced
 strategy id), all heads on one trunk pass, 11 denoiser calls in a ``lax.scan`` after the encoder (the network part of
@@ -28,7 +28,6 @@ from mdiff_jax.xla_options import planning_compiler_options
 
 _ROUNDS = flags.DEFINE_integer("rounds", 10, "interleaved rounds")
 _REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per variant and round")
-_CPU_KERNELS = flags.DEFINE_bool("cpu_kernels", False, "config.model.cpu_kernels (mdiff_jax.model.cpu_kernels)")
 _SOLVER_CALLS = 11  # DPM-Solver++ 2M, 10 steps + denoise-to-zero
 
 
@@ -93,7 +92,6 @@ def build(config):
 def main(argv):
     del argv
     config = get_base_config()
-    config.model.cpu_kernels = _CPU_KERNELS.value
     results = time_interleaved(build(config), _ROUNDS.value, _REPEATS.value)
     for name, r in results.items():
         print(f"{name:24s} min {r['min_ms']:8.3f} ms   median {r['median_ms']:8.3f} ms")

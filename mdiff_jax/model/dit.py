@@ -11,8 +11,6 @@ sampler with a known time grid can compute for all its steps at once) and the to
 The reference recomputes everything inside every network evaluation; precomputing is exact in eval mode.
 
 Tokens are whole agent trajectories: each of the P = 1 + M agents is one token of (1 + future_len) x 4 values.
-Every module has a ``cpu_kernels`` attribute (``config.model.cpu_kernels``): its layers then come from
-:mod:`mdiff_jax.model.cpu_kernels`, with the same parameters.
 """
 
 from __future__ import annotations
@@ -23,8 +21,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mdiff_jax.model.cpu_kernels import layer_set
-from mdiff_jax.model.layers import Mlp, MultiHeadAttention, embedding_normal, gelu
+from mdiff_jax.model.layers import Mlp, MultiHeadAttention, TorchLayerNorm, embedding_normal, gelu
 from mdiff_jax.model.mixer import mix_and_pool
 
 # Sizes fixed in the reference (they do not follow hidden_dim).
@@ -61,13 +58,11 @@ class TimestepEmbedder(nn.Module):
     """``dit.py:TimestepEmbedder``: sinusoidal features of t -> Linear (``mlp.0``) -> SiLU -> Linear (``mlp.2``)."""
 
     hidden_dim: int
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, t: jax.Array) -> jax.Array:
-        dense = layer_set(self.cpu_kernels).Dense
-        h = dense(self.hidden_dim, name="mlp_0")(timestep_frequencies(t))
-        return dense(self.hidden_dim, name="mlp_2")(nn.silu(h))
+        h = nn.Dense(self.hidden_dim, name="mlp_0")(timestep_frequencies(t))
+        return nn.Dense(self.hidden_dim, name="mlp_2")(nn.silu(h))
 
 
 class RouteEncoder(nn.Module):
@@ -85,19 +80,15 @@ class RouteEncoder(nn.Module):
     dropout_rate: float
     mixer_tokens: int = ROUTE_MIXER_TOKENS
     mixer_channels: int = ROUTE_MIXER_CHANNELS
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, route_lanes: jax.Array, train: bool = False) -> jax.Array:
-        layers = layer_set(self.cpu_kernels)
         points = route_lanes[..., :4].reshape(route_lanes.shape[0], -1, 4)
         has_route = jnp.any(points != 0, axis=(1, 2))
         x = mix_and_pool(points, mixer_tokens=self.mixer_tokens, mixer_channels=self.mixer_channels,
-                         block_names=["Mixer"], dropout_rate=self.dropout_rate, train=train,
-                         cpu_kernels=self.cpu_kernels)
-        x = layers.LayerNorm(name="norm")(x)
-        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, layer_set=layers,
-                name="emb_project")(x, train)
+                         block_names=["Mixer"], dropout_rate=self.dropout_rate, train=train)
+        x = TorchLayerNorm(name="norm")(x)
+        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, name="emb_project")(x, train)
         return jnp.where(has_route[:, None], x, 0.0)
 
 
@@ -121,21 +112,19 @@ class DiTBlock(nn.Module):
     mlp_ratio: float
     dropout_rate: float
     paper_residuals: bool = False
-    cpu_kernels: bool = False
 
     def setup(self):
         d = self.hidden_dim
         mlp_hidden = int(d * self.mlp_ratio)
-        layers = layer_set(self.cpu_kernels)
-        self.norm1 = layers.LayerNorm()
-        self.attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate, layers)
-        self.norm2 = layers.LayerNorm()
-        self.mlp1 = Mlp(mlp_hidden, d, approximate_gelu=True, layer_set=layers)
-        self.adaLN_modulation_1 = layers.Dense(6 * d)
-        self.norm3 = layers.LayerNorm()
-        self.cross_attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate, layers)
-        self.norm4 = layers.LayerNorm()
-        self.mlp2 = Mlp(mlp_hidden, d, approximate_gelu=True, layer_set=layers)
+        self.norm1 = TorchLayerNorm()
+        self.attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate)
+        self.norm2 = TorchLayerNorm()
+        self.mlp1 = Mlp(mlp_hidden, d, approximate_gelu=True)
+        self.adaLN_modulation_1 = nn.Dense(6 * d)
+        self.norm3 = TorchLayerNorm()
+        self.cross_attn = MultiHeadAttention(d, self.num_heads, self.dropout_rate)
+        self.norm4 = TorchLayerNorm()
+        self.mlp2 = Mlp(mlp_hidden, d, approximate_gelu=True)
 
     def cross_key_value(self, encoding: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Cross-attention (keys [B, H, hd, T], values [B, H, T, hd]) of the encoder tokens (time-independent)."""
@@ -191,7 +180,6 @@ class DiTTrunk(nn.Module):
             (:data:`EGO_STATUS_CHANNELS`): an Mlp(D, D) embedding of those normalised channels is added to the
             route encoding, so it reaches every block's and every head's adaLN condition. The reference's planner
             sees only the ego's pose and must infer its motion from the scene.
-        cpu_kernels: Build the layers from :mod:`mdiff_jax.model.cpu_kernels` (same parameters).
     """
 
     hidden_dim: int
@@ -205,21 +193,18 @@ class DiTTrunk(nn.Module):
     route_mixer_channels: int = ROUTE_MIXER_CHANNELS
     preproj_hidden: int = PREPROJ_HIDDEN
     ego_status: str = ""
-    cpu_kernels: bool = False
 
     def setup(self):
         d = self.hidden_dim
-        layers = layer_set(self.cpu_kernels)
         self.route_encoder = RouteEncoder(d, self.route_dropout_rate, self.route_mixer_tokens,
-                                          self.route_mixer_channels, self.cpu_kernels)
+                                          self.route_mixer_channels)
         self.agent_embedding = nn.Embed(2, d, embedding_init=embedding_normal)
-        self.preproj = Mlp(self.preproj_hidden, d, layer_set=layers)
-        self.t_embedder = TimestepEmbedder(d, self.cpu_kernels)
+        self.preproj = Mlp(self.preproj_hidden, d)
+        self.t_embedder = TimestepEmbedder(d)
         if self.ego_status:
-            self.ego_status_embedding = Mlp(d, d, approximate_gelu=True, layer_set=layers)
+            self.ego_status_embedding = Mlp(d, d, approximate_gelu=True)
         self.blocks = [
-            DiTBlock(d, self.num_heads, self.mlp_ratio, self.attention_dropout_rate, self.paper_residuals,
-                     self.cpu_kernels)
+            DiTBlock(d, self.num_heads, self.mlp_ratio, self.attention_dropout_rate, self.paper_residuals)
             for _ in range(self.depth)
         ]
 
@@ -313,19 +298,16 @@ class FinalLayer(nn.Module):
 
     Attributes:
         output_dim: (1 + future_len) * 4.
-        cpu_kernels: Build the layers from :mod:`mdiff_jax.model.cpu_kernels` (same parameters).
     """
 
     output_dim: int
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, y: jax.Array) -> jax.Array:
         d = x.shape[-1]
-        layers = layer_set(self.cpu_kernels)
-        shift, scale = jnp.split(layers.Dense(2 * d, name="adaLN_modulation_1")(nn.silu(y)), 2, axis=-1)
-        x = modulate(layers.LayerNorm(name="norm_final")(x), shift, scale)
-        x = layers.LayerNorm(name="proj_0")(x)
-        x = gelu(layers.Dense(FINAL_LAYER_EXPANSION * d, name="proj_1")(x), approximate=True)
-        x = layers.LayerNorm(name="proj_3")(x)
-        return layers.Dense(self.output_dim, name="proj_4")(x)
+        shift, scale = jnp.split(nn.Dense(2 * d, name="adaLN_modulation_1")(nn.silu(y)), 2, axis=-1)
+        x = modulate(TorchLayerNorm(name="norm_final")(x), shift, scale)
+        x = TorchLayerNorm(name="proj_0")(x)
+        x = gelu(nn.Dense(FINAL_LAYER_EXPANSION * d, name="proj_1")(x), approximate=True)
+        x = TorchLayerNorm(name="proj_3")(x)
+        return nn.Dense(self.output_dim, name="proj_4")(x)

@@ -18,9 +18,6 @@ lane point          0..7 (traffic-light one-hot excluded)            lane valid 
 All encoders record their outputs with ``self.sow('intermediates', ...)`` under the key names of the parity
 fixture (``neighbor_features``, ``fusion_input``, ...); sowing costs nothing unless the caller asks for the
 collection (``mdiff_jax.model.network.encode(..., return_intermediates=True)``).
-
-Every module has a ``cpu_kernels`` attribute (``config.model.cpu_kernels``): its layers then come from
-:mod:`mdiff_jax.model.cpu_kernels`, with the same parameters.
 """
 
 from __future__ import annotations
@@ -29,8 +26,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mdiff_jax.model.cpu_kernels import layer_set
-from mdiff_jax.model.layers import DropPath, Mlp, MultiHeadAttention, embedding_normal
+from mdiff_jax.model.layers import DropPath, Mlp, MultiHeadAttention, TorchLayerNorm, embedding_normal
 from mdiff_jax.model.mixer import mix_and_pool
 
 # Mixer sizes of the agent and lane encoders; fixed in the reference (they do not follow hidden_dim).
@@ -62,11 +58,9 @@ class AgentFusionEncoder(nn.Module):
     dropout_rate: float
     mixer_tokens: int = ITEM_MIXER_TOKENS
     mixer_channels: int = ITEM_MIXER_CHANNELS
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, agents: jax.Array, train: bool = False):
-        layers = layer_set(self.cpu_kernels)
         agent_type = agents[:, :, -1, 8:]
         states = agents[..., :8]
         step_valid = jnp.any(states != 0, axis=-1)
@@ -74,11 +68,10 @@ class AgentFusionEncoder(nn.Module):
         x = jnp.concatenate([states, step_valid[..., None].astype(states.dtype)], axis=-1)
         x = mix_and_pool(x, mixer_tokens=self.mixer_tokens, mixer_channels=self.mixer_channels,
                          block_names=[f"blocks_{i}" for i in range(self.depth)], dropout_rate=self.dropout_rate,
-                         train=train, cpu_kernels=self.cpu_kernels)
-        x = x + layers.Dense(self.mixer_channels, name="type_emb")(agent_type)
-        x = layers.LayerNorm(name="norm")(x)
-        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, layer_set=layers,
-                name="emb_project")(x, train)
+                         train=train)
+        x = x + nn.Dense(self.mixer_channels, name="type_emb")(agent_type)
+        x = TorchLayerNorm(name="norm")(x)
+        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, name="emb_project")(x, train)
         x = jnp.where(agent_valid[..., None], x, 0.0)
         return x, ~agent_valid, _position_feature(agents[:, :, -1, :4], 0)
 
@@ -92,13 +85,11 @@ class StaticFusionEncoder(nn.Module):
 
     hidden_dim: int
     dropout_rate: float
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, static: jax.Array, train: bool = False):
         valid = jnp.any(static != 0, axis=-1)
-        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate,
-                layer_set=layer_set(self.cpu_kernels), name="projection")(static, train)
+        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, name="projection")(static, train)
         x = jnp.where(valid[..., None], x, 0.0)
         return x, ~valid, _position_feature(static[..., :4], 1)
 
@@ -120,11 +111,9 @@ class LaneFusionEncoder(nn.Module):
     dropout_rate: float
     mixer_tokens: int = ITEM_MIXER_TOKENS
     mixer_channels: int = ITEM_MIXER_CHANNELS
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, lanes: jax.Array, speed_limit: jax.Array, has_speed_limit: jax.Array, train: bool = False):
-        layers = layer_set(self.cpu_kernels)
         traffic_light = lanes[:, :, 0, 8:]
         points = lanes[..., :8]
         lane_valid = jnp.any(points != 0, axis=(-1, -2))
@@ -134,16 +123,15 @@ class LaneFusionEncoder(nn.Module):
 
         x = mix_and_pool(points, mixer_tokens=self.mixer_tokens, mixer_channels=self.mixer_channels,
                          block_names=[f"blocks_{i}" for i in range(self.depth)], dropout_rate=self.dropout_rate,
-                         train=train, cpu_kernels=self.cpu_kernels)
-        known_speed = layers.Dense(self.mixer_channels, name="speed_limit_emb")(speed_limit)
+                         train=train)
+        known_speed = nn.Dense(self.mixer_channels, name="speed_limit_emb")(speed_limit)
         unknown_speed = nn.Embed(1, self.mixer_channels, embedding_init=embedding_normal, name="unknown_speed_emb")(
             jnp.zeros((1,), jnp.int32)
         )[0]
         speed = jnp.where(has_speed_limit.astype(bool), known_speed, unknown_speed)
-        x = x + speed + layers.Dense(self.mixer_channels, name="traffic_emb")(traffic_light)
-        x = layers.LayerNorm(name="norm")(x)
-        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, layer_set=layers,
-                name="emb_project")(x, train)
+        x = x + speed + nn.Dense(self.mixer_channels, name="traffic_emb")(traffic_light)
+        x = TorchLayerNorm(name="norm")(x)
+        x = Mlp(self.hidden_dim, self.hidden_dim, dropout_rate=self.dropout_rate, name="emb_project")(x, train)
         x = jnp.where(lane_valid[..., None], x, 0.0)
         return x, ~lane_valid, _position_feature(xy_cos_sin, 2)
 
@@ -159,17 +147,14 @@ class SelfAttentionBlock(nn.Module):
     num_heads: int
     mlp_ratio: float
     dropout_rate: float
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, key_padding_mask: jax.Array, train: bool = False) -> jax.Array:
-        layers = layer_set(self.cpu_kernels)
         drop_path = DropPath(self.dropout_rate, name="drop_path")
-        attn = MultiHeadAttention(self.hidden_dim, self.num_heads, self.dropout_rate, layers, name="attn")
-        x = x + drop_path(attn(layers.LayerNorm(name="norm1")(x), x, key_padding_mask, train), train)
-        mlp = Mlp(int(self.hidden_dim * self.mlp_ratio), self.hidden_dim, dropout_rate=self.dropout_rate,
-                  layer_set=layers, name="mlp")
-        return x + drop_path(mlp(layers.LayerNorm(name="norm2")(x), train), train)
+        attn = MultiHeadAttention(self.hidden_dim, self.num_heads, self.dropout_rate, name="attn")
+        x = x + drop_path(attn(TorchLayerNorm(name="norm1")(x), x, key_padding_mask, train), train)
+        mlp = Mlp(int(self.hidden_dim * self.mlp_ratio), self.hidden_dim, dropout_rate=self.dropout_rate, name="mlp")
+        return x + drop_path(mlp(TorchLayerNorm(name="norm2")(x), train), train)
 
 
 class FusionEncoder(nn.Module):
@@ -185,18 +170,16 @@ class FusionEncoder(nn.Module):
     mlp_ratio: float
     depth: int
     dropout_rate: float
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, invalid: jax.Array, train: bool = False) -> jax.Array:
         key_padding_mask = invalid.at[:, 0].set(False)
         for i in range(self.depth):
             x = SelfAttentionBlock(
-                self.hidden_dim, self.num_heads, self.mlp_ratio, self.dropout_rate, self.cpu_kernels,
-                name=f"blocks_{i}",
+                self.hidden_dim, self.num_heads, self.mlp_ratio, self.dropout_rate, name=f"blocks_{i}"
             )(x, key_padding_mask, train)
             self.sow("intermediates", "fusion_block_outputs", x)
-        return layer_set(self.cpu_kernels).LayerNorm(name="norm")(x)
+        return TorchLayerNorm(name="norm")(x)
 
 
 class Encoder(nn.Module):
@@ -210,7 +193,6 @@ class Encoder(nn.Module):
         dropout_rate: ``encoder_drop_path_rate`` (dropout, attention dropout and DropPath).
         mixer_tokens, mixer_channels: token and channel widths of the agent and lane MLP-Mixers (the reference
             hard-codes 64 and 128; smaller values make CPU-sized models).
-        cpu_kernels: Build the layers from :mod:`mdiff_jax.model.cpu_kernels` (same parameters).
     """
 
     hidden_dim: int
@@ -220,7 +202,6 @@ class Encoder(nn.Module):
     dropout_rate: float
     mixer_tokens: int = ITEM_MIXER_TOKENS
     mixer_channels: int = ITEM_MIXER_CHANNELS
-    cpu_kernels: bool = False
 
     @nn.compact
     def __call__(
@@ -247,14 +228,14 @@ class Encoder(nn.Module):
         """
         agents, agent_invalid, agent_pos = AgentFusionEncoder(
             self.hidden_dim, self.depth, self.dropout_rate, self.mixer_tokens, self.mixer_channels,
-            self.cpu_kernels, name="neighbor_encoder",
+            name="neighbor_encoder",
         )(neighbor_agents_past, train)
         static, static_invalid, static_pos = StaticFusionEncoder(
-            self.hidden_dim, self.dropout_rate, self.cpu_kernels, name="static_encoder"
+            self.hidden_dim, self.dropout_rate, name="static_encoder"
         )(static_objects, train)
         lane, lane_invalid, lane_pos = LaneFusionEncoder(
             self.hidden_dim, self.depth, self.dropout_rate, self.mixer_tokens, self.mixer_channels,
-            self.cpu_kernels, name="lane_encoder",
+            name="lane_encoder",
         )(lanes, lanes_speed_limit, lanes_has_speed_limit, train)
         for key, value in [
             ("neighbor_features", agents), ("neighbor_pos", agent_pos),
@@ -267,12 +248,11 @@ class Encoder(nn.Module):
         invalid = jnp.concatenate([agent_invalid, static_invalid, lane_invalid], axis=1)
         position = jnp.concatenate([agent_pos, static_pos, lane_pos], axis=1)
         # pos_emb only on valid tokens: invalid tokens enter the fusion as exact zeros, not as pos_emb's bias.
-        position = layer_set(self.cpu_kernels).Dense(self.hidden_dim, name="pos_emb")(position)
+        position = nn.Dense(self.hidden_dim, name="pos_emb")(position)
         tokens = tokens + jnp.where(invalid[..., None], 0.0, position)
         self.sow("intermediates", "fusion_input", tokens)
 
         encoding = FusionEncoder(
-            self.hidden_dim, self.num_heads, self.mlp_ratio, self.depth, self.dropout_rate, self.cpu_kernels,
-            name="fusion",
+            self.hidden_dim, self.num_heads, self.mlp_ratio, self.depth, self.dropout_rate, name="fusion",
         )(tokens, invalid, train)
         return encoding, invalid

@@ -13,10 +13,6 @@ Every layer reproduces the module the reference Diffusion Planner uses (``ZhengY
 * :class:`TokenDense` is the MLP-Mixer's token-mixing ``torch.nn.Linear`` (the reference transposes, applies a
   Linear and transposes back) on activations laid out tokens first, as one matrix product.
 
-Modules build their Dense, LayerNorm and Dropout layers from a :class:`LayerSet`: :data:`PLAIN_LAYERS` here, or
-the CPU-kernel twins of :mod:`mdiff_jax.model.cpu_kernels` (same parameters, same values up to float32 rounding)
-when ``config.model.cpu_kernels`` is on.
-
 Dropout convention for the whole model: modules take ``train: bool``; with ``train=True`` and a rate > 0 they draw
 from the ``'dropout'`` rng collection; with ``train=False`` they are the identity, so evaluation is deterministic and
 needs no rng (``shared/design/reference_architecture.md`` section 4). The ``'dropout'`` keys are counter-hash keys
@@ -26,7 +22,7 @@ needs no rng (``shared/design/reference_architecture.md`` section 4). The ``'dro
 from __future__ import annotations
 
 import functools
-from typing import Callable, NamedTuple, Optional
+from typing import Optional
 
 import flax.linen as nn
 import jax
@@ -65,23 +61,6 @@ class TokenDense(nn.Module):
         return out.reshape((self.features,) + x.shape[1:])
 
 
-class LayerSet(NamedTuple):
-    """The three layer constructors every module builds from; each takes the arguments of the Flax layer.
-
-    Attributes:
-        Dense: ``Dense(features, name=...)``, parameters ``kernel`` [in, features] and ``bias``.
-        LayerNorm: ``LayerNorm(name=...)`` over the last axis, parameters ``scale`` and ``bias``.
-        Dropout: ``Dropout(rate)``, called as ``(x, deterministic=...)``.
-    """
-
-    Dense: Callable[..., nn.Module]
-    LayerNorm: Callable[..., nn.Module]
-    Dropout: Callable[..., nn.Module]
-
-
-PLAIN_LAYERS = LayerSet(Dense=nn.Dense, LayerNorm=TorchLayerNorm, Dropout=nn.Dropout)
-
-
 def gelu(x: jax.Array, *, approximate: bool) -> jax.Array:
     """``nn.GELU()`` (``approximate=False``, erf form) or ``nn.GELU(approximate='tanh')``.
 
@@ -104,7 +83,6 @@ class Mlp(nn.Module):
         out_features: Width of fc2.
         approximate_gelu: False for exact (erf) GELU, True for the tanh approximation.
         dropout_rate: timm's ``drop``, applied after the activation and again after fc2.
-        layer_set: Where the Dense (on the last axis) and Dropout layers come from.
         over_tokens: Map the leading axis instead of the last one.
     """
 
@@ -112,21 +90,19 @@ class Mlp(nn.Module):
     out_features: int
     approximate_gelu: bool = False
     dropout_rate: float = 0.0
-    layer_set: LayerSet = PLAIN_LAYERS
     over_tokens: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        layers = self.layer_set
-        dense = TokenDense if self.over_tokens else layers.Dense
+        dense = TokenDense if self.over_tokens else nn.Dense
         row_shape = None if self.over_tokens else x.shape[:-1]
         if row_shape is not None:
             # As rows [N, features]: XLA:CPU takes the weight gradient of a 2-D product ~1.5x faster than that of a
             # batched one (its contraction over all leading axes).
             x = x.reshape(-1, x.shape[-1])
         x = gelu(dense(self.hidden_features, name="fc1")(x), approximate=self.approximate_gelu)
-        x = layers.Dropout(self.dropout_rate)(x, deterministic=not train)
-        x = layers.Dropout(self.dropout_rate)(dense(self.out_features, name="fc2")(x), deterministic=not train)
+        x = nn.Dropout(self.dropout_rate)(x, deterministic=not train)
+        x = nn.Dropout(self.dropout_rate)(dense(self.out_features, name="fc2")(x), deterministic=not train)
         return x if row_shape is None else x.reshape(row_shape + (self.out_features,))
 
 
@@ -178,13 +154,11 @@ class MultiHeadAttention(nn.Module):
         embed_dim: D.
         num_heads: Number of heads; D must be divisible by it.
         dropout_rate: Attention-weight dropout (training only).
-        layer_set: Where ``out_proj`` and the dropout come from.
     """
 
     embed_dim: int
     num_heads: int
     dropout_rate: float = 0.0
-    layer_set: LayerSet = PLAIN_LAYERS
 
     def setup(self):
         if self.embed_dim % self.num_heads:
@@ -194,8 +168,8 @@ class MultiHeadAttention(nn.Module):
         self.q_bias = self.param("q_bias", zeros, (d,))
         self.kv_kernel = self.param("kv_kernel", packed_in_proj_init(d), (d, 2 * d))
         self.kv_bias = self.param("kv_bias", zeros, (2 * d,))
-        self.out_proj = self.layer_set.Dense(d)
-        self.attention_dropout = self.layer_set.Dropout(self.dropout_rate)
+        self.out_proj = nn.Dense(d)
+        self.attention_dropout = nn.Dropout(self.dropout_rate)
 
     @property
     def head_dim(self) -> int:

@@ -15,8 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mdiff_jax.model.cpu_kernels import layer_set
-from mdiff_jax.model.layers import PLAIN_LAYERS, LayerSet, Mlp
+from mdiff_jax.model.layers import Mlp, TorchLayerNorm
 
 
 class MixerBlock(nn.Module):
@@ -29,21 +28,17 @@ class MixerBlock(nn.Module):
 
     Attributes:
         dropout_rate: The reference's ``drop_path_rate`` argument, which is plain Mlp dropout.
-        layer_set: Where the layers come from.
     """
 
     dropout_rate: float = 0.0
-    layer_set: LayerSet = PLAIN_LAYERS
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         tokens, channels = x.shape[0], x.shape[-1]
-        layers = self.layer_set
-        tokens_mlp = Mlp(tokens, tokens, dropout_rate=self.dropout_rate, layer_set=layers, over_tokens=True,
-                         name="tokens_mlp")
-        x = x + tokens_mlp(layers.LayerNorm(name="norm1")(x), train)
-        channels_mlp = Mlp(channels, channels, dropout_rate=self.dropout_rate, layer_set=layers, name="channels_mlp")
-        return x + channels_mlp(layers.LayerNorm(name="norm2")(x), train)
+        tokens_mlp = Mlp(tokens, tokens, dropout_rate=self.dropout_rate, over_tokens=True, name="tokens_mlp")
+        x = x + tokens_mlp(TorchLayerNorm(name="norm1")(x), train)
+        channels_mlp = Mlp(channels, channels, dropout_rate=self.dropout_rate, name="channels_mlp")
+        return x + channels_mlp(TorchLayerNorm(name="norm2")(x), train)
 
 
 def mix_and_pool(
@@ -54,7 +49,6 @@ def mix_and_pool(
     block_names: Sequence[str],
     dropout_rate: float,
     train: bool,
-    cpu_kernels: bool = False,
 ) -> jax.Array:
     """The per-item stem shared by the agent, lane and route encoders, built inside the calling module.
 
@@ -68,15 +62,13 @@ def mix_and_pool(
         block_names: One MixerBlock per name (the reference's ``blocks.<i>`` or ``Mixer``).
         dropout_rate: The blocks' Mlp dropout.
         train: Dropout on.
-        cpu_kernels: Build the layers from :mod:`mdiff_jax.model.cpu_kernels` (same parameters).
 
     Returns:
         [..., C], the token mean.
     """
-    layers = layer_set(cpu_kernels)
     x = jnp.moveaxis(x, -2, 0)  # [points, ..., features]
-    x = Mlp(mixer_channels, mixer_channels, layer_set=layers, name="channel_pre_project")(x)
-    x = Mlp(mixer_tokens, mixer_tokens, layer_set=layers, over_tokens=True, name="token_pre_project")(x)
+    x = Mlp(mixer_channels, mixer_channels, name="channel_pre_project")(x)
+    x = Mlp(mixer_tokens, mixer_tokens, over_tokens=True, name="token_pre_project")(x)
     for name in block_names:
-        x = MixerBlock(dropout_rate, layers, name=name)(x, train)
+        x = MixerBlock(dropout_rate, name=name)(x, train)
     return jnp.mean(x, axis=0)

@@ -21,9 +21,8 @@ All functions are jittable; ``config`` is static (close over it, or pass an ``ml
 static argument). With ``train=True`` a ``rng`` must be given; it feeds the ``'dropout'`` collection. ``train=False``
 is deterministic and exact w.r.t. the reference in eval mode. The network is an x_start (x0-prediction) model only.
 
-Dropout keys become counter-hash keys (:func:`mdiff_jax.model.dropout_prng.dropout_key`). With
-``config.model.cpu_kernels`` the modules build their layers from :mod:`mdiff_jax.model.cpu_kernels` (same
-parameter tree, same values up to float32 rounding); without it every layer is a plain Flax one.
+Dropout keys become counter-hash keys (:func:`mdiff_jax.model.dropout_prng.dropout_key`); every layer is a plain
+Flax one.
 """
 
 from __future__ import annotations
@@ -108,12 +107,10 @@ class TrunkOutput:
     Attributes:
         features: [B, P, D] agent tokens after the last DiT block.
         condition: [B, D] adaLN condition y = route encoding + time embedding.
-        cpu_kernels: Whether the heads run with :mod:`mdiff_jax.model.cpu_kernels` (static; the trunk's setting).
     """
 
     features: jax.Array
     condition: jax.Array
-    cpu_kernels: bool = struct.field(pytree_node=False, default=False)
 
     def agents(self, start: int, stop: int) -> "TrunkOutput":
         """The trunk output of agents ``start:stop`` only (the condition is per scene)."""
@@ -146,11 +143,6 @@ def trajectory_dim(config) -> int:
     return (int(config.data.future_len) + 1) * 4
 
 
-def uses_cpu_kernels(config) -> bool:
-    """``config.model.cpu_kernels``; False where a config has no such field."""
-    return bool(config.model.get("cpu_kernels", False))
-
-
 def build_encoder(config) -> Encoder:
     """The Linen encoder module for ``config.model``."""
     m = config.model
@@ -162,7 +154,6 @@ def build_encoder(config) -> Encoder:
         dropout_rate=float(m.encoder_drop_path_rate),
         mixer_tokens=int(m.mixer_tokens),
         mixer_channels=int(m.mixer_channels),
-        cpu_kernels=uses_cpu_kernels(config),
     )
 
 
@@ -196,7 +187,6 @@ def build_trunk(config) -> DiTTrunk:
         route_mixer_channels=int(m.route_mixer_channels),
         preproj_hidden=int(m.preproj_hidden),
         ego_status=ego_status_channels(m.get("ego_status", "")),
-        cpu_kernels=uses_cpu_kernels(config),
     )
 
 
@@ -634,13 +624,12 @@ def trunk_forward(
         y, modulations = _step_condition(params, config, cond, t, lookup=True)
     args = (x_t.reshape(batch, agents, -1), modulations, cond.cross_key_values, cond.self_attn_mask, train,
             plans_per_scene)
-    head_layers = dict(cpu_kernels=uses_cpu_kernels(config))
     if return_intermediates:
         features, state = trunk.apply(variables, *args, rngs=rngs, mutable=["intermediates"])
         intermediates = {**_flatten_intermediates(time_state["intermediates"]),
                          **_flatten_intermediates(state["intermediates"])}
-        return TrunkOutput(features, y, **head_layers), intermediates
-    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y, **head_layers)
+        return TrunkOutput(features, y), intermediates
+    return TrunkOutput(trunk.apply(variables, *args, rngs=rngs), y)
 
 
 def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
@@ -656,7 +645,7 @@ def apply_head(head_params: Params, trunk_out: TrunkOutput) -> jax.Array:
         x0 prediction [B, P, 1 + future_len, 4].
     """
     output_dim = head_params["proj_4"]["kernel"].shape[-1]
-    head = FinalLayer(output_dim, cpu_kernels=trunk_out.cpu_kernels)
+    head = FinalLayer(output_dim)
     out = head.apply({"params": head_params}, trunk_out.features, trunk_out.condition)
     return out.reshape(out.shape[:2] + (-1, 4))
 

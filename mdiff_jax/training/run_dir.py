@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import logging
 from pathlib import Path
 
 import jax
@@ -22,21 +23,59 @@ from mdiff_jax.config import get_base_config
 from mdiff_jax.training.checkpoint import CHECKPOINT_DIR, STATE_ITEM, Checkpointer
 
 CONFIG_FILE = "config.json"
-# Fields that choose how the same model is computed, not what it is (kernels on or off agree to rounding): a run
-# may resume under either.
-IMPLEMENTATION_FIELDS = {"model": ("cpu_kernels",)}
+# Config fields the library no longer has, with the saved value that means what the code does now; ANY_VALUE: every
+# value does. A saved config drops them at such a value and is refused at any other.
+ANY_VALUE = object()
+REMOVED_FIELDS = {
+    "model": {
+        "x0_skip_sigma_data": 0.0,  # x0 preconditioning; 0 = the plain x0-prediction network
+        "cpu_kernels": ANY_VALUE,  # opt-in XLA:CPU layer twins; they never changed the parameters
+    },
+}
+_logged_removed_fields: set[tuple[str, str]] = set()
 INIT_FILE = "init.json"  # {"init": the run directory this run's parameters came from, ...}
 
 
-def read_config(workdir) -> ml_collections.ConfigDict:
-    """The config a run was made with (tuples come back as lists, which every consumer accepts)."""
-    path = Path(workdir) / CONFIG_FILE
+def drop_removed_fields(data: dict, path) -> dict:
+    """``data`` (a saved config as JSON) without the :data:`REMOVED_FIELDS` it holds at their current-behaviour
+    value, each dropped field logged once per file.
+
+    Raises:
+        ValueError: a removed field at another value (a run this code cannot reproduce), naming file, field, value.
+    """
+    for block, fields in REMOVED_FIELDS.items():
+        saved = data.get(block)
+        if not isinstance(saved, dict):
+            continue
+        for field in sorted(fields.keys() & saved.keys()):
+            name, value, current_behaviour = f"{block}.{field}", saved.pop(field), fields[field]
+            if current_behaviour is not ANY_VALUE and value != current_behaviour:
+                raise ValueError(f"{path}: {name} = {value!r}, a setting this code no longer has (it computes what "
+                                 f"{name} = {current_behaviour!r} did); this run cannot be loaded")
+            if (str(path), name) not in _logged_removed_fields:
+                _logged_removed_fields.add((str(path), name))
+                logging.info("%s: ignoring the removed field %s = %r (the code does what this value did)",
+                             path, name, value)
+    return data
+
+
+def _read_saved_config(path: Path) -> dict:
+    """A ``config.json`` as JSON, less :data:`REMOVED_FIELDS`."""
     try:
         data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: no such file; is {workdir} a run directory?") from None
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
+    return drop_removed_fields(data, path)
+
+
+def read_config(workdir) -> ml_collections.ConfigDict:
+    """The config a run was made with, less :data:`REMOVED_FIELDS` (tuples come back as lists, which every consumer
+    accepts)."""
+    path = Path(workdir) / CONFIG_FILE
+    try:
+        data = _read_saved_config(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file; is {workdir} a run directory?") from None
     data.setdefault("model", {})
     if "strategies" in data["model"]:
         data["model"]["strategies"] = tuple(data["model"]["strategies"])
@@ -61,7 +100,7 @@ def check_workdir(config, workdir, keys=("model", "data", "diffusion"), allowed=
     workdir = Path(workdir)
     saved = workdir / CONFIG_FILE
     if saved.exists():
-        before = json.loads(saved.read_text())
+        before = _read_saved_config(saved)
         now = json.loads(config.to_json())
         defaults = json.loads(get_base_config().to_json())
         for key in keys:
@@ -70,10 +109,6 @@ def check_workdir(config, workdir, keys=("model", "data", "diffusion"), allowed=
                 # A field added to the library after the run was made holds its default there: a default that
                 # reproduces the earlier behaviour, so the run is the same run.
                 old = {**{k: v for k, v in defaults[key].items() if k not in old}, **old}
-            if isinstance(old, dict) and isinstance(new, dict):
-                for field in IMPLEMENTATION_FIELDS.get(key, ()):
-                    old.pop(field, None)
-                    new.pop(field, None)
             if old == new:
                 continue
             if isinstance(old, dict) and isinstance(new, dict):
