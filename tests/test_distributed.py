@@ -31,10 +31,13 @@ def _micro_config():
     return get_config()
 
 
-# The two-process runs compile the train step in four processes (about three minutes on 2 cores): CI's second
-# stage runs them (.ci/run sets MDIFF_MULTIPROCESS=1), so the main suite stays within its ten minutes.
+# The two-process runs compile the train step in four processes (about three minutes on 2 cores), and the GRPO
+# runs on four forced devices against one compile the GRPO step in two subprocesses (about a minute with a cold
+# cache): CI's second stage runs them (.ci/run sets MDIFF_MULTIPROCESS=1), so the main suite stays within its ten
+# minutes.
 multiprocess = pytest.mark.skipif(not os.environ.get("MDIFF_MULTIPROCESS"),
-                                  reason="two-process runs: set MDIFF_MULTIPROCESS=1 (CI's second stage does)")
+                                  reason="multi-process and GRPO multi-device runs: set MDIFF_MULTIPROCESS=1 (CI's "
+                                         "second stage does)")
 
 
 @pytest.fixture(scope="module")
@@ -399,6 +402,7 @@ def _compare_grpo_runs(sharded: Path, one: Path, init: Path) -> None:
         assert moved > 1e-4, tree
 
 
+@multiprocess
 def test_grpo_sharded_over_devices_equals_one_device(tmp_path, grpo_heads, grpo_four):
     four, sharded = grpo_four
     one = _grpo_run(grpo_heads, tmp_path / "one", 1)
