@@ -38,7 +38,7 @@ from mdiff_jax.data.scene import scene_spec
 from mdiff_jax.model import network
 from mdiff_jax.planner import Planner, encode_and_condition
 from mdiff_jax.timing import interleaved_median_ms
-from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
+from mdiff_jax.xla_options import XLA_DEFAULT, planning_compiler_options, training_compiler_options
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/paper.py", "model config")
 BENCHMARKS = ("plan", "train", "sim", "grpo")
@@ -122,7 +122,11 @@ def benchmark_train(config, repeats: int, batch: int = 32) -> dict:
         jax.block_until_ready(m)
 
     step_ms = median_ms(one_step, repeats)
-    matmul_gflop = flops.matmul_flops(step, holder["state"], scene) / 1e9
+    # Counted on the same step built without compiler options: a jit that carries them cannot be traced inside
+    # another (make_jaxpr); the products are the same.
+    counted = config.copy_and_resolve_references()
+    counted.train.ynn_fusion = XLA_DEFAULT
+    matmul_gflop = flops.matmul_flops(make_train_step(counted, tx, schedule), holder["state"], scene) / 1e9
     peak = flops.peak_matmul_gflops()
     return {"what": "train", "batch": batch, "train_step_ms": step_ms, "examples_per_sec": batch / step_ms * 1000.0,
             "matmul_gflop": matmul_gflop, "peak_matmul_gflops": peak, "matmul_floor_ms": matmul_gflop / peak * 1e3,

@@ -41,8 +41,10 @@ def test_plan_benchmark_reports_the_planner_it_times():
     assert result["compiler_options"] == (planning_compiler_options() or {})
 
 
-def test_train_benchmark_reports_the_step_it_times():
+@pytest.mark.parametrize("ynn_fusion", ["xla_default", "LIBRARY_FUSION_TYPE_DOT"])  # tiny.py sets the second
+def test_train_benchmark_reports_the_step_it_times(ynn_fusion):
     config = get_config()
+    config.train.ynn_fusion = ynn_fusion
     result = benchmark.benchmark_train(config, repeats=2, batch=4)
     assert result["batch"] == 4 and result["train_step_ms"] > 0
     assert result["examples_per_sec"] == pytest.approx(4 / result["train_step_ms"] * 1000.0)
