@@ -183,7 +183,8 @@ def test_resume_from_a_checkpoint_without_the_data_seed(tmp_path):
 
     from mdiff_jax.training import checkpoint as ckpt
     from mdiff_jax.training.optim import make_optimizer
-    from mdiff_jax.training.pretrain import _start_state, data_mesh, init_state, to_host
+    from mdiff_jax.training.distributed import data_mesh, to_host
+    from mdiff_jax.training.pretrain import _start_state, init_state
 
     config = _micro_config()
     config.seed = 5

@@ -52,9 +52,7 @@ class Checkpointer:
         without restoring it; empty if it cannot be read (:meth:`restore` then says why)."""
         checkpointer = ocp.StandardCheckpointer()
         try:
-            metadata = checkpointer.metadata(self.directory / str(step) / STATE_ITEM)
-            tree = getattr(metadata, "item_metadata", metadata)
-            return dict(tree) if tree is not None else {}
+            return state_metadata(checkpointer, self.directory / str(step) / STATE_ITEM)
         except Exception as e:  # orbax/tensorstore raise many types for a damaged checkpoint
             logging.warning("no metadata for checkpoint %s (%s)", self.directory / str(step), type(e).__name__)
             return {}
@@ -104,6 +102,14 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+def state_metadata(checkpointer: ocp.StandardCheckpointer, path) -> dict:
+    """The structure of the state item at ``path`` (nested dicts, leaves orbax's array metadata: shape, dtype),
+    read without restoring it; empty where it holds none. Raises what orbax raises for an unreadable item."""
+    metadata = checkpointer.metadata(path)
+    tree = getattr(metadata, "item_metadata", metadata)
+    return dict(tree) if tree is not None else {}
 
 
 def _check_finite(state) -> None:

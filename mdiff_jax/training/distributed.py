@@ -99,6 +99,14 @@ def compiled_together(jitted, *args, name: str, **static):
     return compiled
 
 
+def primary_first(name: str, fn):
+    """``fn()`` on process 0 and, once it has returned there, on every other process: for work whose files process
+    0 writes and the others then read (the generated scene sets). One process: just ``fn()``."""
+    result = fn() if is_primary() else None
+    barrier(name)
+    return result if is_primary() else fn()
+
+
 def is_primary() -> bool:
     """True on the process that writes metrics, logs and summaries (process 0)."""
     return jax.process_index() == 0

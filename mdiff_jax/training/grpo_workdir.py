@@ -41,10 +41,7 @@ def prepare_workdir(config, init_workdir: Path, workdir: Path, init_step: int):
     if distributed.is_primary():
         run_dir.write_config(workdir, config)
         run_dir.write_init_record(workdir, init_workdir, init_step=init_step, init_from=config.init_from)
-        run_data = prepare_data(data_config, workdir, search=search)
-    distributed.barrier("grpo:data")  # the others read the scenes once process 0 has generated them
-    if not distributed.is_primary():
-        run_data = prepare_data(data_config, workdir, search=search)
+    run_data = distributed.primary_first("grpo:data", lambda: prepare_data(data_config, workdir, search=search))
     train_set, validation = run_data.train, None
     if "selection" in config:
         train_set, validation = split_validation(run_data.train, int(config.selection.validation_scenes))

@@ -21,7 +21,7 @@ import numpy as np
 from mdiff_jax.data.loader import SceneDataset
 from mdiff_jax.eval.head_eval import evaluate_head
 from mdiff_jax.rl import masking
-from mdiff_jax.training.pretrain import to_host
+from mdiff_jax.training.distributed import to_host
 
 
 def split_validation(train_set: SceneDataset, count: int) -> tuple[SceneDataset, SceneDataset]:

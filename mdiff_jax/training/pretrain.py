@@ -204,9 +204,7 @@ def _prepare_shared(config, workdir: Path) -> RunData:
     distributed.barrier("pretrain:checked")
     if distributed.is_primary():
         (workdir / CONFIG_FILE).write_text(config.to_json(indent=2) + "\n")
-        run_data = prepare_data(config, workdir)
-    distributed.barrier("pretrain:data")
-    return run_data if distributed.is_primary() else prepare_data(config, workdir)
+    return distributed.primary_first("pretrain:data", lambda: prepare_data(config, workdir))
 
 
 def _start_state(config, tx, checkpointer: ckpt.Checkpointer, replicated: NamedSharding) -> tuple[dict, int | None]:

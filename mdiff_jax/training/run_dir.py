@@ -20,7 +20,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from mdiff_jax.config import get_base_config
-from mdiff_jax.training.checkpoint import CHECKPOINT_DIR, STATE_ITEM, Checkpointer
+from mdiff_jax.training.checkpoint import CHECKPOINT_DIR, STATE_ITEM, Checkpointer, state_metadata
 
 CONFIG_FILE = "config.json"
 # Config fields the library no longer has, with the saved value that means what the code does now; ANY_VALUE: every
@@ -163,8 +163,9 @@ def load_state_tree(workdir, step: int | None = None) -> tuple[dict, int]:
     checkpointer = ocp.StandardCheckpointer()
     path = directory / str(step) / STATE_ITEM
     try:
-        metadata = checkpointer.metadata(path)
-        saved = dict(getattr(metadata, "item_metadata", metadata))
+        saved = state_metadata(checkpointer, path)
+        if not saved:
+            raise ValueError("no state metadata")
         state = checkpointer.restore(path, jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), saved))
     except Exception as e:
         raise ValueError(f"{directory / str(step)}: unreadable checkpoint ({type(e).__name__}: {e})") from e
