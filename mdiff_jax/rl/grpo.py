@@ -377,6 +377,11 @@ def _reward_scenes(batch: Mapping[str, Array]) -> dict:
     return {k: jnp.asarray(batch[k]) for k in SCENE_KEYS if k in batch}
 
 
+def group_rewards(reward_fn, x0: Array, batch: Mapping[str, Array]) -> tuple[Array, dict]:
+    """``reward_fn`` on every member's ego plan of a group's rollouts x0 [G, B, ...]: (rewards [G, B], terms)."""
+    return jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(ego_plans(x0), _reward_scenes(batch))
+
+
 def _reward_metrics(terms: Mapping[str, rewards.MetricResult], total: Array) -> dict:
     out = {"reward_mean": jnp.mean(total), "reward_std": jnp.std(total)}
     for name, result in terms.items():
@@ -577,7 +582,7 @@ def grpo_step(state, batch, rng=None, *, config, strategy: str):
         old = Rollout(*_sample_members(rollout, sampler, state["old_head"], keys, True))
     else:
         old = _sample_old_group(rollout, sampler, state["old_head"], keys, int(g.mc_samples), _resim_split(config))
-    total, terms = jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(ego_plans(old.x0), _reward_scenes(batch))
+    total, terms = group_rewards(reward_fn, old.x0, batch)
     adv, degenerate = group_advantages(total, float(g.adv_eps), float(g.adv_clip), float(g.degenerate_std))
     if per_step:
         loss_fn = _per_step_loss(config, old, adv, state["old_head"], state["ref_head"])
@@ -626,7 +631,7 @@ def benchmark(config, strategy: str, params, batch: Mapping[str, Array], repeats
         return metrics
 
     reward_fn = rewards.make_reward_fn(config.grpo.rewards, strategy)
-    score = jax.jit(lambda x0, b: jax.vmap(jax.vmap(reward_fn), in_axes=(0, None))(ego_plans(x0), _reward_scenes(b))[0])
+    score = jax.jit(lambda x0, b: group_rewards(reward_fn, x0, b)[0])
     plans = sample(params, head, batch, rng)
     runs = {
         "sampling_ms": lambda: sample(params, head, batch, rng),
