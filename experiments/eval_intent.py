@@ -5,7 +5,7 @@
 
 Without ``--data`` it scores every method (the learned default ``embedding``, the ``keyword`` baseline, and the
 ``llm`` endpoint when ``MDIFF_LLM_BASE_URL`` and ``MDIFF_LLM_MODEL`` are set) on every held-out set
-(``heldout_v2.jsonl``, ``intent_heldout.jsonl``, ``blind_v2.jsonl``), prints a Markdown table of accuracy and
+(``heldout_v3.jsonl``, ``heldout_v2.jsonl``, ``intent_heldout.jsonl``, ``blind_v2.jsonl``), prints a Markdown table of accuracy and
 expected calibration error, and writes ``report.json`` (everything, errors included) and ``confusion.md`` (one 4x4
 confusion matrix per method and set) into ``--out``.
 
@@ -37,8 +37,8 @@ _LLM_BASE_URL = flags.DEFINE_string("llm_base_url", None, "LLM backend: chat-com
 _LLM_MODEL = flags.DEFINE_string("llm_model", None, "LLM backend: model name.")
 _LLM_API_KEY = flags.DEFINE_string("llm_api_key", None, "LLM backend: API key.")
 
-HELDOUT_SETS = {"heldout_v2": dataset.HELDOUT_V2_PATH, "heldout_v4": dataset.HELDOUT_PATH,
-                "blind_v2": dataset.BLIND_V2_PATH}
+HELDOUT_SETS = {"heldout_v3": dataset.HELDOUT_V3_PATH, "heldout_v2": dataset.HELDOUT_V2_PATH,
+                "heldout_v4": dataset.HELDOUT_PATH, "blind_v2": dataset.BLIND_V2_PATH}
 
 
 def _llm_config():
@@ -66,15 +66,15 @@ def evaluate(examples: list[dataset.LabelledUtterance], backend: intent.IntentBa
 
     Returns:
         The report: accuracy, n, ece (10 bins over the decisions' confidence), confusion (expected -> predicted ->
-        count), per_category accuracy, low_confidence (decisions that kept the strategy in force) and the
-        misclassified examples.
+        count), per_category and per_language ("en" where a line names none) accuracy, low_confidence (decisions
+        that kept the strategy in force) and the misclassified examples.
     """
     warm = getattr(backend, "warm", None) or getattr(getattr(backend, "reader", None), "warm", None)
     if warm is not None:
         warm([turn for example in examples for turn in (*example.history, example.text)])
     confusion = {expected: dict.fromkeys(strategies, 0) for expected in strategies}
     errors, confidence, correct = [], [], []
-    by_category = collections.defaultdict(list)
+    by_category, by_language = collections.defaultdict(list), collections.defaultdict(list)
     low_confidence = 0
     for example in examples:
         decision = intent.parse(example.text, example.history, backend=backend, strategies=strategies)
@@ -83,6 +83,7 @@ def evaluate(examples: list[dataset.LabelledUtterance], backend: intent.IntentBa
         confidence.append(decision.confidence)
         correct.append(right)
         by_category[example.category or "all"].append(right)
+        by_language[example.language or "en"].append(right)
         low_confidence += bool(getattr(decision, "low_confidence", False))
         if not right:
             errors.append({"line": example.line, "text": example.text, "history": list(example.history),
@@ -95,12 +96,16 @@ def evaluate(examples: list[dataset.LabelledUtterance], backend: intent.IntentBa
         "n": n,
         "ece": head.expected_calibration_error(np.array(confidence), np.array(correct)),
         "confusion": confusion,
-        "per_category": {name: {"n": len(hits), "accuracy": float(np.mean(hits))}
-                         for name, hits in sorted(by_category.items())},
+        "per_category": _accuracy_by(by_category),
+        "per_language": _accuracy_by(by_language),
         "low_confidence": low_confidence,
         "errors": errors,
         "backend": backend.name,
     }
+
+
+def _accuracy_by(hits_by_name: dict) -> dict:
+    return {name: {"n": len(hits), "accuracy": float(np.mean(hits))} for name, hits in sorted(hits_by_name.items())}
 
 
 def confusion_markdown(confusion: dict, strategies) -> str:

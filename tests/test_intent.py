@@ -29,8 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 # from the same data and seed on first use.
 MEASURED = {"heldout_v2": 150 / 168, "heldout_v4": 192 / 202, "blind_v2": 201 / 216}
 MARGIN = 0.012  # 2 of 168, 2 of 202, 2 of 216
-HELDOUT = {"heldout_v2": dataset.HELDOUT_V2_PATH, "heldout_v4": dataset.HELDOUT_PATH,
-           "blind_v2": dataset.BLIND_V2_PATH}
+HELDOUT = {"heldout_v3": dataset.HELDOUT_V3_PATH, "heldout_v2": dataset.HELDOUT_V2_PATH,
+           "heldout_v4": dataset.HELDOUT_PATH, "blind_v2": dataset.BLIND_V2_PATH}
 
 
 @pytest.fixture(scope="module")
@@ -211,16 +211,20 @@ def test_embedding_cache_survives_eviction(monkeypatch):
 
 
 def test_shipped_data_independence():
-    heldout_v2 = dataset.load_labelled(dataset.HELDOUT_V2_PATH)
-    assert len(heldout_v2) >= 150
-    counts = {s: sum(e.strategy == s for e in heldout_v2) for s in DEFAULT_STRATEGIES}
-    assert min(counts.values()) == max(counts.values()), counts  # balanced
     categories = {"direct", "negation", "contrast", "hedging", "implicit", "correction", "non_english"}
-    assert {e.category for e in heldout_v2} == categories
+    for path in (dataset.HELDOUT_V3_PATH, dataset.HELDOUT_V2_PATH):
+        lines = dataset.load_labelled(path)
+        assert len(lines) >= 150, path
+        counts = {s: sum(e.strategy == s for e in lines) for s in DEFAULT_STRATEGIES}
+        assert min(counts.values()) == max(counts.values()), (path, counts)  # balanced
+        assert {e.category for e in lines} == categories, path
+        assert all(bool(e.history) == (e.category == "correction") for e in lines), path
+    v3_languages = {e.language for e in dataset.load_labelled(dataset.HELDOUT_V3_PATH) if e.category == "non_english"}
+    assert v3_languages == {"de", "fr", "es", "zh"}
     trained_on = set()
-    for path in (dataset.TRAIN_PATH, dataset.DEV_PATH):
+    for path in dataset.TRAINING_FILES:
         trained_on |= {e.text.lower() for e in dataset.load_labelled(path)}
-    for path in HELDOUT.values():
+    for path in dataset.HELDOUT_FILES:
         assert not trained_on & {e.text.lower() for e in dataset.load_labelled(path)}, path
 
 
@@ -238,6 +242,9 @@ def test_dataset_errors_name_file_and_line(tmp_path):
         "empty text": {"text": " ", "strategy": "base"},
         "'history' must be a list": {"text": "ok", "strategy": "base", "history": "late"},
         "'category' must be a string": {"text": "ok", "strategy": "base", "category": 3},
+        "'language' must be a string": {"text": "ok", "strategy": "base", "language": ["de"]},
+        "'current' must be one of": {"text": "ok", "strategy": "base", "current": "sporty", "history": ["x"]},
+        "needs a 'history'": {"text": "ok", "strategy": "base", "current": "aggressive"},
     }
     for message, bad_line in cases.items():
         path = _write_jsonl(tmp_path / "bad.jsonl", [{"text": "fine", "strategy": "base"}, bad_line])
@@ -261,7 +268,7 @@ class _StubBackend:
 def test_evaluate_counts_confusion_categories_and_ece(tmp_path):
     from experiments import eval_intent  # pylint: disable=import-outside-toplevel
 
-    rows = [{"text": "a", "strategy": "conservative", "category": "implicit"},
+    rows = [{"text": "a", "strategy": "conservative", "category": "implicit", "language": "de"},
             {"text": "b", "strategy": "aggressive", "history": ["x"], "category": "correction"},
             {"text": "c", "strategy": "comfortable", "category": "implicit"}]
     examples = dataset.load_labelled(_write_jsonl(tmp_path / "mini.jsonl", rows))
@@ -270,6 +277,7 @@ def test_evaluate_counts_confusion_categories_and_ece(tmp_path):
     assert report["n"] == 3 and report["accuracy"] == pytest.approx(2 / 3)
     assert report["confusion"]["comfortable"]["base"] == 1 and report["low_confidence"] == 1
     assert report["per_category"]["implicit"] == {"n": 2, "accuracy": 0.5}
+    assert report["per_language"] == {"de": {"n": 1, "accuracy": 1.0}, "en": {"n": 2, "accuracy": 0.5}}
     # Bins: two right at confidence 1.0 (gap 0), one wrong at 0.4 (gap 0.4), each weighted by its share.
     assert report["ece"] == pytest.approx(0.4 / 3)
     (error,) = report["errors"]
@@ -307,7 +315,7 @@ def test_eval_intent_program_reports_bad_line(tmp_path):
 
 def test_train_intent_program_end_to_end(tmp_path):
     output = tmp_path / "head.npz"
-    result = _run("experiments.train_intent", f"--output={output}", "--size=120", "--data=", "--epochs=3",
+    result = _run("experiments.train_intent", f"--output={output}", "--size=120", "--foreign_size=40", "--data=", "--epochs=3",
                   "--hidden=16", timeout=240)
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout.strip().splitlines()[-1])

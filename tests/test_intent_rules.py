@@ -41,8 +41,7 @@ def test_generator_is_deterministic_and_covers_every_category():
     first, again = generate.generate(seed=3, size=800), generate.generate(seed=3, size=800)
     assert first == again and first != generate.generate(seed=4, size=800)
     categories = collections.Counter(example.category for example in first)
-    assert set(categories) == {"direct", "hedging", "implicit", "negation", "contrast", "correction", "neutral",
-                               "non_english"}
+    assert set(categories) == {"direct", "hedging", "implicit", "negation", "contrast", "correction", "neutral"}
     for example in first:
         assert example.target in KNOWN_STRATEGIES and example.current in KNOWN_STRATEGIES and example.text
     # A neutral remark keeps whatever strategy is in force; a correction has the turn that set it.
@@ -61,13 +60,13 @@ def test_training_set_shares_no_sentence_with_the_heldout_sets():
     assert 0 < len(generated) - len(clean) < 0.01 * len(generated)
     assert training.decontaminate(generated, [dataset.HELDOUT_V2_PATH]) == generated
     kept = {key(example.text) for example in clean}
-    for path in training.HELDOUT_PATHS:
+    for path in dataset.HELDOUT_FILES:
         assert not kept & {key(example.text) for example in dataset.load_labelled(path)}, path
 
 
 def test_comparatives_move_one_step_along_the_speed_order():
-    assert generate._step("conservative", 1) == "base" and generate._step("base", 1) == "aggressive"
-    assert generate._step("aggressive", 1) == "aggressive" and generate._step("comfortable", -1) == "conservative"
+    assert generate.speed_step("conservative", 1) == "base" and generate.speed_step("base", 1) == "aggressive"
+    assert generate.speed_step("aggressive", 1) == "aggressive" and generate.speed_step("comfortable", -1) == "conservative"
 
 
 def test_labelled_lines_become_augmented_triples():
@@ -79,6 +78,17 @@ def test_labelled_lines_become_augmented_triples():
         (s, s) for s in KNOWN_STRATEGIES}
     assert triples.targets[4:] == ("aggressive", "aggressive") and triples.current[4] == "base"
     assert "ok" not in triples.texts  # its current strategy is not written down
+    # A correction whose file writes down the strategy its history left in force is one triple from that strategy.
+    correction = dataset.LabelledUtterance("slower than that", "base", False, 4, ("hurry",), current="aggressive")
+    assert training.from_labelled([correction]) == training.Triples(("slower than that",), ("aggressive",), ("base",))
+
+
+def test_paraphrases_lose_their_heldout_sentences(tmp_path):
+    heldout = tmp_path / "heldout.jsonl"
+    heldout.write_text('{"text": "The snow has stopped.", "strategy": "base"}\n')
+    examples = [dataset.LabelledUtterance("the snow has stopped!", "base", False, 1),
+                dataset.LabelledUtterance("the snow has stopped, hurry", "aggressive", False, 2)]
+    assert training.decontaminate(examples, [heldout]) == examples[1:]
 
 
 def test_head_learns_keep_and_relative_moves_on_a_toy_set():
@@ -91,7 +101,7 @@ def test_head_learns_keep_and_relative_moves_on_a_toy_set():
         is_faster = index % 8 >= 4
         rows.append((faster if is_faster else neutral) + 0.05 * rng.normal(size=8))
         current.append(before)
-        after = KNOWN_STRATEGIES.index(generate._step(KNOWN_STRATEGIES[before], 1)) if is_faster else before
+        after = KNOWN_STRATEGIES.index(generate.speed_step(KNOWN_STRATEGIES[before], 1)) if is_faster else before
         targets.append(after)
     trained = head.train_head(np.array(rows), np.array(current), np.array(targets),
                               head.HeadConfig(hidden=32, epochs=60, batch_size=64, learning_rate=1e-2))

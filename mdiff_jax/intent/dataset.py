@@ -2,9 +2,11 @@
 
 Optional fields: ``"history"``, a list of earlier user turns (oldest first) for multi-turn examples;
 ``"no_preference": true`` for utterances that state no preference at all (greetings, thanks, bare destinations):
-their strategy is still "base", but in a conversation they keep the previous decision; and ``"category"``, a
-free-form tag (held-out v2: direct, negation, contrast, hedging, implicit, correction, non_english) reported
-per category by ``experiments.eval_intent``.
+their strategy is still "base", but in a conversation they keep the previous decision; ``"current"``, on a line
+with a history, the strategy that history left in force (training files: it makes the line a training triple);
+``"category"``, a free-form tag (held-out sets: direct, negation, contrast, hedging, implicit, correction,
+non_english) reported per category by ``experiments.eval_intent``; and ``"language"``, an ISO 639-1 code for
+non-English lines.
 """
 
 from __future__ import annotations
@@ -20,12 +22,22 @@ from mdiff_jax.intent.decision import KNOWN_STRATEGIES, NO_PREFERENCE
 DATA_DIR = pathlib.Path(__file__).resolve().parent / "data"
 TRAIN_PATH = DATA_DIR / "intent_train.jsonl"
 HELDOUT_PATH = DATA_DIR / "intent_heldout.jsonl"
-# Written by hand before the learned head was first trained and never tuned on (see data/README.md).
-HELDOUT_V2_PATH = DATA_DIR / "heldout_v2.jsonl"
-# Used during development for error analysis and model selection (never trained on); see data/README.md.
-DEV_PATH = DATA_DIR / "intent_dev.jsonl"
 # A second blind set, written before the round-5 fixes and evaluated once after them; never trained on.
 BLIND_V2_PATH = DATA_DIR / "blind_v2.jsonl"
+# Written by hand before the first learned head was trained; scored once with it, then used for error analysis and
+# model selection of the present head (never trained on; see data/README.md).
+HELDOUT_V2_PATH = DATA_DIR / "heldout_v2.jsonl"
+# Written by hand before the present head's training data and model were chosen; never tuned on.
+HELDOUT_V3_PATH = DATA_DIR / "heldout_v3.jsonl"
+# Chose hyper-parameters (with heldout_v2), then joined the final head's training data; see data/README.md.
+DEV_PATH = DATA_DIR / "intent_dev.jsonl"
+# Hand-written paraphrases by family (negation and contrast, situations, corrections, non-English): training only.
+PARAPHRASE_PATHS = tuple(DATA_DIR / f"paraphrase_{name}.jsonl"
+                         for name in ("en_negation_contrast", "en_situations", "en_corrections", "foreign"))
+# What the default head trains on (the development file joined it once the settings were chosen), and what it
+# must never see: sentences of the held-out files are dropped from every training source.
+TRAINING_FILES = (TRAIN_PATH, *PARAPHRASE_PATHS, DEV_PATH)
+HELDOUT_FILES = (HELDOUT_V3_PATH, HELDOUT_V2_PATH, HELDOUT_PATH, BLIND_V2_PATH)
 
 
 class DatasetError(ValueError):
@@ -43,6 +55,8 @@ class LabelledUtterance:
         line: 1-based line number in its file.
         history: earlier user turns, oldest first.
         category: the line's optional "category" tag ("" when absent).
+        current: the strategy in force before ``text`` ("" when not written down).
+        language: ISO 639-1 code of a non-English line ("" for English).
     """
 
     text: str
@@ -51,6 +65,8 @@ class LabelledUtterance:
     line: int
     history: tuple[str, ...] = ()
     category: str = ""
+    current: str = ""
+    language: str = ""
 
     @property
     def intent_label(self) -> str:
@@ -73,8 +89,8 @@ def load_labelled(
     Raises:
         FileNotFoundError: when the file does not exist.
         DatasetError: for invalid JSON, a non-object line, a missing or non-string "text"/"strategy", an empty
-            text, an unknown strategy, a "history" that is not a list of non-empty strings, or a no-preference line
-            whose strategy is not "base".
+            text, an unknown strategy, a "history" that is not a list of non-empty strings, a no-preference line
+            whose strategy is not "base", or a "current" that is not a strategy or comes without a history.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -105,10 +121,12 @@ def load_labelled(
             history = row.get("history", [])
             if not isinstance(history, list) or not all(isinstance(turn, str) and turn.strip() for turn in history):
                 raise DatasetError(f"{where}: 'history' must be a list of non-empty strings")
-            category = row.get("category", "")
-            if not isinstance(category, str):
-                raise DatasetError(f"{where}: 'category' must be a string")
-            examples.append(
-                LabelledUtterance(row["text"], row["strategy"], no_preference, line_number, tuple(history), category)
-            )
+            for key in ("category", "language"):
+                if not isinstance(row.get(key, ""), str):
+                    raise DatasetError(f"{where}: {key!r} must be a string")
+            current = row.get("current", "")
+            if "current" in row and (current not in strategies or not history):
+                raise DatasetError(f"{where}: 'current' must be one of {tuple(strategies)} and needs a 'history'")
+            examples.append(LabelledUtterance(row["text"], row["strategy"], no_preference, line_number, tuple(history),
+                                              row.get("category", ""), current, row.get("language", "")))
     return examples

@@ -1,9 +1,11 @@
-"""Offline default backend: all-MiniLM-L6-v2 sentence embeddings and a trained MLP head (:mod:`.head`).
+"""Offline default backend: all-MiniLM-L6-v2 sentence embeddings, hashed word n-grams and a trained head
+(:mod:`.head`).
 
 Each turn of a conversation is embedded twice, whole and its last clause (the general contrast-scope rule of
-:mod:`mdiff_jax.intent.rules`; no phrase lists), and read by the head together with the strategy in force before
-it, so negation, contrast, hedging, implicit situations and corrections are all learnt from data
-(:mod:`mdiff_jax.intent.generate` plus the hand-written ``data/intent_train.jsonl`` and ``intent_dev.jsonl``).
+:mod:`mdiff_jax.intent.rules`; no phrase lists), and read by the head together with its n-grams
+(:mod:`.ngrams`) and the strategy in force before it, so negation, contrast, hedging, implicit situations,
+corrections and other languages are all learnt from data (:mod:`mdiff_jax.intent.generate`,
+:mod:`mdiff_jax.intent.generate_foreign` and the hand-written files of ``dataset.TRAINING_FILES``).
 No weights are committed: the first use trains the head from the package's data (deterministic, about two minutes
 on two CPU cores, nothing downloaded) and caches it (``$MDIFF_CACHE_DIR``, default ``~/.cache/mdiff_jax``) under a
 key of everything it is built from; ``python -m experiments.train_intent`` builds it ahead and reports its figures.
@@ -24,13 +26,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mdiff_jax.intent import dataset, minilm, rules
+from mdiff_jax.intent import dataset, minilm, ngrams, rules
 from mdiff_jax.intent.decision import KNOWN_STRATEGIES, Decision
 from mdiff_jax.intent.head import Head
 
 # What the default head is built from: a change to any of these builds a new head under a new cache key.
-_HEAD_SOURCES = ("generate.py", "training.py", "head.py", "rules.py", "data/intent_train.jsonl",
-                 "data/intent_dev.jsonl", "data/heldout_v2.jsonl", "data/intent_heldout.jsonl", "data/blind_v2.jsonl")
+_HEAD_SOURCES = ("generate.py", "generate_foreign.py", "training.py", "head.py", "ngrams.py", "rules.py", "dataset.py",
+                 *(f"data/{path.name}" for path in (*dataset.TRAINING_FILES, *dataset.HELDOUT_FILES)))
 # Below this calibrated probability a turn does not change the strategy: under 0.5 the head is more likely wrong
 # than right about the new strategy, and keeping the current one is the safer default. Not tuned on any data.
 KEEP_THRESHOLD = 0.5
@@ -125,7 +127,8 @@ class EmbeddingBackend:
     def probabilities(self, text: str, current: str) -> tuple[np.ndarray, float]:
         """Calibrated ``[4]`` probabilities over KNOWN_STRATEGIES after ``text`` said in ``current``, and p(keep)."""
         inputs = head_inputs([text], self.embed)
-        final, keep = self.head.strategy_probabilities(inputs, np.array([KNOWN_STRATEGIES.index(current)]))
+        current_id = np.array([KNOWN_STRATEGIES.index(current)])
+        final, keep = self.head.strategy_probabilities(inputs, current_id, ngrams.head_grams([text]))
         return final[0], float(keep[0])
 
     def decide(self, utterance: str, history: Sequence[str], strategies: Sequence[str]) -> Decision:

@@ -14,8 +14,9 @@ car is in, so that "thanks" keeps it and "slower than that" moves one step from 
   conservative < base < aggressive, "smoother than that" is comfortable, a reset is base, an ended condition
   ("the fog has lifted") returns to base, an acknowledgement keeps the current strategy.
 * ``neutral``: destinations, small talk, questions: no preference, so the current strategy is kept.
-* ``non_english``: German, French, Spanish and Chinese requests and situations (a small share; MiniLM's vocabulary
-  is English-centric, so these mostly teach it the few sub-words it shares).
+
+German, French, Spanish and Chinese examples of the same families come from :mod:`.generate_foreign`, which
+shares this module's label rules (:func:`speed_step`, :func:`contrast_target`).
 
 The held-out file ``data/heldout_v2.jsonl`` was written by hand before this generator and shares none of its
 templates; a test checks that no held-out sentence is generated.
@@ -156,25 +157,6 @@ SMOOTHER = ["smoother than that", "gentler than this", "a bit softer than that",
 CORRECTION_OPENINGS = ["no, ", "hmm, ", "actually, ", "wait, ", "", "nope, ", "ok but "]
 _SPEED_ORDER = (C, B, A)
 
-# Non-English requests and situations (German, French, Spanish, Chinese).
-FOREIGN = {
-    A: ["schneller, bitte", "ich habe es eilig", "wir sind spät dran, gib Gas", "beeil dich bitte",
-        "plus vite, s'il te plaît", "je suis pressé", "dépêche-toi, je vais rater mon train", "accélère un peu",
-        "más rápido", "tengo prisa", "date prisa, por favor", "vamos tarde, acelera", "快点", "我赶时间",
-        "请开快些", "我要赶飞机"],
-    C: ["fahr vorsichtig", "langsamer bitte, es ist glatt", "es ist neblig, sei vorsichtig", "Abstand halten bitte",
-        "ralentis, s'il te plaît", "sois prudent, la route est glissante", "il neige, roule lentement",
-        "ve con cuidado", "más despacio, hay niebla", "la carretera está helada", "慢一点", "小心开车",
-        "下雪了，开慢点", "前面有很多行人"],
-    M: ["fahr sanft bitte", "mir wird schlecht, bitte ruhig fahren", "das Baby schläft", "roule doucement",
-        "j'ai mal au cœur", "freine en douceur, s'il te plaît", "conduce con suavidad", "estoy mareado",
-        "el bebé está dormido", "sin movimientos bruscos", "开稳一点", "我晕车", "宝宝在睡觉", "刹车轻一点"],
-    B: ["fahr normal", "ganz normal bitte", "wie gewohnt fahren", "conduis normalement", "comme d'habitude",
-        "retour à la normale", "conduce normal", "como siempre", "vuelve a lo normal", "正常开", "照常开就好",
-        "恢复正常"],
-}
-
-
 def _fill(template: str, rng: random.Random) -> str:
     """Fills every {slot} of a template with a random filler."""
     return template.format(**{key: rng.choice(values) for key, values in FILLERS.items()})
@@ -196,22 +178,20 @@ def _request(strategy: str, rng: random.Random, hedged: bool = False) -> str:
 
 
 def _single_turn(rng: random.Random, count: int) -> list[Generated]:
-    """Direct, hedged, implicit, neutral and non-English single turns."""
+    """Direct, hedged, implicit and neutral single turns."""
     out = []
     for _ in range(count):
         strategy = rng.choice(KNOWN_STRATEGIES)
-        kind = rng.choice(["direct", "direct", "hedging", "implicit", "implicit", "situation+request", "non_english"])
+        kind = rng.choice(["direct", "direct", "hedging", "implicit", "implicit", "situation+request"])
         if kind == "direct":
             text = _request(strategy, rng)
         elif kind == "hedging":
             text = _request(strategy, rng, hedged=True)
         elif kind == "implicit":
             text = _fill(rng.choice(SITUATIONS[strategy]), rng)
-        elif kind == "situation+request":
+        else:
             link = rng.choice([", so {r}", ", {r}", ". {r}", " - {r}", ", please {r}"])
             text = _fill(rng.choice(SITUATIONS[strategy]), rng) + link.format(r=rng.choice(REQUESTS[strategy]))
-        else:
-            text = rng.choice(FOREIGN[strategy])
         # A neutral remark ("take me to the station") states no preference: it keeps whatever the car does.
         neutral = strategy == B and kind == "implicit"
         current = rng.choice(KNOWN_STRATEGIES) if neutral or rng.random() < 0.3 else B
@@ -294,7 +274,7 @@ def _needs(rng: random.Random, count: int) -> list[Generated]:
     return out
 
 
-def _contrast_target(first: str, second: str) -> str:
+def contrast_target(first: str, second: str) -> str:
     """A hazard beats time pressure in either order; otherwise the later part wins."""
     return C if {first, second} == {A, C} else second
 
@@ -332,11 +312,11 @@ def _contrasts(rng: random.Random, count: int) -> list[Generated]:
             text = f"{_fill(rng.choice(ENDED[ended]), rng)}{rng.choice([', and ', ', so ', ' and now '])}" \
                    f"{_part(second, rng) if second != ended else rng.choice(REQUESTS[B])}"
             first, second = B, second if second != ended else B
-        out.append(Generated(_sentence(text, rng), _contrast_target(first, second), B, (), "contrast"))
+        out.append(Generated(_sentence(text, rng), contrast_target(first, second), B, (), "contrast"))
     return out
 
 
-def _step(current: str, direction: int) -> str:
+def speed_step(current: str, direction: int) -> str:
     """One step along conservative < base < aggressive; comfortable sits with base for speed."""
     position = _SPEED_ORDER.index(current if current != M else B)
     return _SPEED_ORDER[min(max(position + direction, 0), 2)]
@@ -352,7 +332,7 @@ def _corrections(rng: random.Random, count: int) -> list[Generated]:
         opening = rng.choice(CORRECTION_OPENINGS)
         if kind == 0:
             direction = rng.choice([1, -1])
-            text, target = opening + rng.choice(FASTER if direction > 0 else SLOWER), _step(current, direction)
+            text, target = opening + rng.choice(FASTER if direction > 0 else SLOWER), speed_step(current, direction)
         elif kind == 1:
             text, target = opening + rng.choice(SMOOTHER), M
         elif kind == 2:
@@ -392,10 +372,12 @@ def generate(seed: int = 0, size: int = 6000) -> list[Generated]:
     rng = random.Random(seed)
     shares = {_single_turn: 0.3, _neutral: 0.07, _negations: 0.15, _needs: 0.12, _contrasts: 0.18,
               _corrections: 0.18}
-    drawn = [example for make, share in shares.items() for example in make(rng, int(size * share))]
-    unique = {}
-    for example in drawn:
-        key = (example.current, example.text.lower())
-        if key not in unique:
-            unique[key] = example
-    return list(unique.values())
+    return unique([example for make, share in shares.items() for example in make(rng, int(size * share))])
+
+
+def unique(examples: list[Generated]) -> list[Generated]:
+    """The first example of each (current strategy, lower-cased text), in order."""
+    first = {}
+    for example in examples:
+        first.setdefault((example.current, example.text.lower()), example)
+    return list(first.values())

@@ -1,13 +1,17 @@
-"""The learned intent head: a small MLP on MiniLM sentence embeddings and the current strategy.
+"""The learned intent head: an MLP on MiniLM sentence embeddings and the current strategy, plus a linear table
+of hashed word n-grams (:mod:`.ngrams`).
 
-Inputs are MiniLM embeddings of one utterance (768-d: whole and last clause, see :mod:`.embedding`) and a one-hot
-of the strategy the car is in. The MLP gives five logits over :data:`~mdiff_jax.intent.decision.INTENT_LABELS`:
-"none" (keep the current strategy) and the four strategies. The probability of ending in strategy ``s`` is
-``p[s] + p[none] * (s == current)``, so an acknowledgement keeps whatever the car does, and the current-strategy
-input lets the hidden layer learn relative corrections ("slower than that" is base after aggressive, conservative
-after base). Training minimises the class-balanced negative log-likelihood of that four-way distribution (minibatch
-Adam, dropout on the hidden layer, L2 on the weights), in JAX/optax; a temperature divides the logits and is fitted
-afterwards on a validation split (:func:`fit_temperature`), so that the reported confidence is calibrated.
+Inputs are MiniLM embeddings of one utterance (768-d: whole and last clause, see :mod:`.embedding`), a one-hot
+of the strategy the car is in, and the hashed unigrams and bigrams of the utterance and of its last clause. The
+MLP gives five logits over :data:`~mdiff_jax.intent.decision.INTENT_LABELS`: "none" (keep the current strategy)
+and the four strategies; each n-gram adds its learnt row of five logits (one table for the whole utterance, one
+for its last clause; the sum is divided by the square root of the n-gram count). The probability of ending in
+strategy ``s`` is ``p[s] + p[none] * (s == current)``, so an acknowledgement keeps whatever the car does, and the
+current-strategy input lets the hidden layer learn relative corrections ("slower than that" is base after
+aggressive, conservative after base). Training minimises the class-balanced negative log-likelihood of that
+four-way distribution (minibatch Adam, dropout on the hidden layer and on n-grams, L2 on the weights), in
+JAX/optax; a temperature divides the logits and is fitted afterwards on a validation split
+(:func:`fit_temperature`), so that the reported confidence is calibrated.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mdiff_jax.intent import ngrams
 from mdiff_jax.intent.decision import INTENT_LABELS, KNOWN_STRATEGIES, NO_PREFERENCE
 
 # Column order of the five logits: keep ("none") first, then the strategies in KNOWN_STRATEGIES order.
@@ -37,8 +42,11 @@ class HeadConfig:
         epochs: passes over the training set.
         batch_size: examples per Adam step.
         learning_rate: peak Adam step size (cosine decay to zero).
-        l2: penalty on the squared weights.
+        l2: penalty on the squared MLP weights.
         dropout: drop rate on the hidden layer during training.
+        gram_l2: penalty on the squared n-gram table.
+        gram_dropout: drop rate of an utterance's n-grams during training.
+        gram_learning_rate: peak Adam step size of the n-gram table.
         seed: initialisation, shuffling and dropout seed.
     """
 
@@ -48,67 +56,104 @@ class HeadConfig:
     learning_rate: float = 2e-3
     l2: float = 1e-5
     dropout: float = 0.1
+    gram_l2: float = 1e-7
+    gram_dropout: float = 0.2
+    gram_learning_rate: float = 1e-2
     seed: int = 0
+
+
+Grams = tuple[np.ndarray, np.ndarray]  # [n, 2, MAX_GRAMS] bucket ids and mask (:func:`ngrams.head_grams`)
 
 
 @dataclasses.dataclass(frozen=True)
 class Head:
-    """Trained weights of the MLP and its temperature (numpy, float32)."""
+    """Trained weights (numpy, float32): the MLP, the n-gram table and the temperature.
+
+    ``grams`` is ``[2, BUCKETS, 5]`` (utterance and last-clause tables) or None for an MLP-only head.
+    """
 
     w1: np.ndarray
     b1: np.ndarray
     w2: np.ndarray
     b2: np.ndarray
     temperature: float = 1.0
+    grams: np.ndarray | None = None
 
-    def logits(self, embeddings: np.ndarray, current: np.ndarray) -> np.ndarray:
-        """``[n, 5]`` logits (before the temperature) for ``[n, d]`` inputs and ``[n]`` current ids."""
-        params = (self.w1, self.b1, self.w2, self.b2)
-        return np.asarray(_logits(params, features(embeddings, current)))
+    def logits(self, embeddings: np.ndarray, current: np.ndarray, grams: Grams | None = None) -> np.ndarray:
+        """``[n, 5]`` logits (before the temperature) for ``[n, d]`` embeddings, ``[n]`` current ids and n-grams.
 
-    def strategy_probabilities(
-        self, embeddings: np.ndarray, current: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+        Raises:
+            ValueError: when the head has an n-gram table and no n-grams are given.
+        """
+        if self.grams is not None and grams is None:
+            raise ValueError("this head reads n-grams: pass ngrams.head_grams(texts)")
+        params = ((self.w1, self.b1, self.w2, self.b2), self.grams)
+        return np.asarray(_logits(params, features(embeddings, current), grams if self.grams is not None else None))
+
+    def strategy_probabilities(self, embeddings: np.ndarray, current: np.ndarray,
+                               grams: Grams | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Calibrated ``[n, 4]`` probabilities over KNOWN_STRATEGIES, and the ``[n]`` probability of "keep"."""
-        return strategy_probabilities(self.logits(embeddings, current) / self.temperature, current)
+        return strategy_probabilities(self.logits(embeddings, current, grams) / self.temperature, current)
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Writes the head as a small ``.npz`` (float16 weights: the file stays a few hundred KB)."""
+        """Writes the head as a small ``.npz``: float16 weights, and only the n-gram rows that training touched."""
         path = pathlib.Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(
-            path, w1=self.w1.astype(np.float16), b1=self.b1.astype(np.float16), w2=self.w2.astype(np.float16),
-            b2=self.b2.astype(np.float16), temperature=np.float32(self.temperature), outputs=np.array(OUTPUTS),
-        )
+        arrays = {name: getattr(self, name).astype(np.float16) for name in ("w1", "b1", "w2", "b2")}
+        if self.grams is not None:
+            flat = self.grams.reshape(-1, len(OUTPUTS))
+            rows = np.flatnonzero(np.any(flat != 0, axis=1)).astype(np.int32)
+            arrays.update(gram_rows=rows, gram_values=flat[rows].astype(np.float16))
+        np.savez_compressed(path, **arrays, temperature=np.float32(self.temperature), outputs=np.array(OUTPUTS))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Head:
         """Reads a head written by :meth:`save`.
 
         Raises:
-            ValueError: when the file's output columns are not :data:`OUTPUTS`.
+            ValueError: when the file's output columns are not :data:`OUTPUTS`, or its n-gram rows do not fit
+                :data:`~mdiff_jax.intent.ngrams.BUCKETS`.
         """
         with np.load(path, allow_pickle=False) as archive:
             outputs = tuple(str(name) for name in archive["outputs"])
             if outputs != OUTPUTS:
                 raise ValueError(f"{path}: head outputs {outputs} differ from {OUTPUTS}")
             weights = {key: archive[key].astype(np.float32) for key in ("w1", "b1", "w2", "b2")}
-            return cls(**weights, temperature=float(archive["temperature"]))
+            grams = None
+            if "gram_rows" in archive:
+                rows, values = archive["gram_rows"], archive["gram_values"].astype(np.float32)
+                if rows.size and (rows.min() < 0 or rows.max() >= 2 * ngrams.BUCKETS):
+                    raise ValueError(f"{path}: n-gram rows outside the {2 * ngrams.BUCKETS} of this version")
+                grams = np.zeros((2 * ngrams.BUCKETS, len(OUTPUTS)), np.float32)
+                grams[rows] = values
+                grams = grams.reshape(2, ngrams.BUCKETS, len(OUTPUTS))
+            return cls(**weights, temperature=float(archive["temperature"]), grams=grams)
 
 
 def features(embeddings: np.ndarray, current: np.ndarray) -> jax.Array:
-    """The head's input: embedding concatenated with the one-hot current strategy."""
+    """The MLP's input: embedding concatenated with the one-hot current strategy."""
     one_hot = jax.nn.one_hot(jnp.asarray(current), len(KNOWN_STRATEGIES))
     return jnp.concatenate([jnp.asarray(embeddings, jnp.float32), one_hot], axis=1)
 
 
-def _logits(params, inputs: jax.Array, dropout_key=None, rate: float = 0.0) -> jax.Array:
-    w1, b1, w2, b2 = params
+def gram_logits(table: jax.Array, ids: jax.Array, mask: jax.Array) -> jax.Array:
+    """``[n, 5]``: the table rows of every n-gram (utterance table for row 0, last-clause table for row 1), summed
+    and divided by the square root of the n-gram count, so a long utterance does not shout a short one down."""
+    rows = jnp.stack([table[0][ids[:, 0]], table[1][ids[:, 1]]], axis=1)  # [n, 2, MAX_GRAMS, 5]
+    count = jnp.sum(mask, axis=(1, 2))[:, None]
+    return jnp.einsum("npgk,npg->nk", rows, mask) / jnp.sqrt(jnp.maximum(count, 1.0))
+
+
+def _logits(params, inputs: jax.Array, grams=None, dropout_key=None, rate: float = 0.0) -> jax.Array:
+    (w1, b1, w2, b2), table = params
     hidden = jax.nn.gelu(inputs @ w1 + b1)
     if dropout_key is not None and rate > 0:
         keep = jax.random.bernoulli(dropout_key, 1.0 - rate, hidden.shape)
         hidden = jnp.where(keep, hidden / (1.0 - rate), 0.0)
-    return hidden @ w2 + b2
+    logits = hidden @ w2 + b2
+    if table is not None and grams is not None:
+        logits = logits + gram_logits(table, jnp.asarray(grams[0]), jnp.asarray(grams[1]))
+    return logits
 
 
 def strategy_probabilities(logits, current) -> tuple[np.ndarray, np.ndarray]:
@@ -125,40 +170,62 @@ def _log_likelihood(logits, current, targets):
     return jnp.log(jnp.take_along_axis(final, targets[:, None], axis=1)[:, 0] + 1e-9)
 
 
+def _initial_params(key: jax.Array, dim: int, config: HeadConfig, with_grams: bool):
+    k1, k2 = jax.random.split(key)
+    mlp = (jax.random.normal(k1, (dim, config.hidden)) * np.sqrt(2.0 / dim), jnp.zeros(config.hidden),
+           jax.random.normal(k2, (config.hidden, len(OUTPUTS))) * np.sqrt(1.0 / config.hidden),
+           jnp.zeros(len(OUTPUTS)))
+    # The table starts at zero: an n-gram never seen in training adds nothing.
+    return mlp, (jnp.zeros((2, ngrams.BUCKETS, len(OUTPUTS))) if with_grams else None)
+
+
+def _optimizer(config: HeadConfig, total_steps: int, with_grams: bool) -> optax.GradientTransformation:
+    """Adam with cosine decay; the sparse n-gram table gets its own, larger step size."""
+    def adam(peak):
+        return optax.adam(optax.cosine_decay_schedule(peak, total_steps))
+
+    labels = (("mlp",) * 4, "grams" if with_grams else None)
+    transforms = {"mlp": adam(config.learning_rate), "grams": adam(config.gram_learning_rate)}
+    return optax.multi_transform(transforms, labels)
+
+
 def train_head(embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
-               config: HeadConfig = HeadConfig()) -> Head:
-    """Fits the MLP (temperature 1; see :func:`fit_temperature`). Deterministic for a config.
+               config: HeadConfig = HeadConfig(), grams: Grams | None = None) -> Head:
+    """Fits the head (temperature 1; see :func:`fit_temperature`). Deterministic for a config.
 
     Args:
-        embeddings: ``[n, d]`` head inputs (:func:`mdiff_jax.intent.embedding.head_inputs`).
+        embeddings: ``[n, d]`` MLP inputs (:func:`mdiff_jax.intent.embedding.head_inputs`).
         current: ``[n]`` ids (in KNOWN_STRATEGIES) of the strategy before each utterance.
         targets: ``[n]`` ids of the strategy after it.
         config: hyper-parameters.
+        grams: the utterances' n-grams (:func:`mdiff_jax.intent.ngrams.head_grams`); None trains an MLP-only head.
 
     Returns:
         The trained head.
     """
     inputs = features(embeddings, current)
     current, targets = jnp.asarray(current), jnp.asarray(targets)
+    gram_ids, gram_mask = (jnp.asarray(a) for a in grams) if grams is not None else (None, None)
     counts = np.bincount(np.asarray(targets), minlength=len(KNOWN_STRATEGIES))
     # Balanced weights: each target strategy contributes equally however many examples it has.
     class_weights = jnp.asarray(len(targets) / (len(counts) * np.maximum(counts, 1)), jnp.float32)[targets]
-    key = jax.random.PRNGKey(config.seed)
-    init_key, key = jax.random.split(key)
-    k1, k2 = jax.random.split(init_key)
-    dim = inputs.shape[1]
-    params = (jax.random.normal(k1, (dim, config.hidden)) * np.sqrt(2.0 / dim), jnp.zeros(config.hidden),
-              jax.random.normal(k2, (config.hidden, len(OUTPUTS))) * np.sqrt(1.0 / config.hidden),
-              jnp.zeros(len(OUTPUTS)))
+    init_key, key = jax.random.split(jax.random.PRNGKey(config.seed))
+    params = _initial_params(init_key, inputs.shape[1], config, grams is not None)
     batch_size = min(config.batch_size, len(targets))  # a tiny set is one full batch
     steps_per_epoch = len(targets) // batch_size
-    schedule = optax.cosine_decay_schedule(config.learning_rate, steps_per_epoch * config.epochs)
-    optimizer = optax.adam(schedule)
+    optimizer = _optimizer(config, steps_per_epoch * config.epochs, grams is not None)
 
-    def loss(params, batch, dropout_key):
-        logits = _logits(params, inputs[batch], dropout_key, config.dropout)
+    def loss(params, batch, step_key):
+        hidden_key, gram_key = jax.random.split(step_key)
+        batch_grams = None
+        if grams is not None:
+            dropped = jax.random.bernoulli(gram_key, 1.0 - config.gram_dropout, gram_mask[batch].shape)
+            batch_grams = (gram_ids[batch], gram_mask[batch] * dropped)
+        logits = _logits(params, inputs[batch], batch_grams, hidden_key, config.dropout)
         nll = -jnp.mean(class_weights[batch] * _log_likelihood(logits, current[batch], targets[batch]))
-        return nll + config.l2 * (jnp.sum(params[0] ** 2) + jnp.sum(params[2] ** 2))
+        (w1, _, w2, _), table = params
+        penalty = config.l2 * (jnp.sum(w1 ** 2) + jnp.sum(w2 ** 2))
+        return nll + penalty + (config.gram_l2 * jnp.sum(table ** 2) if table is not None else 0.0)
 
     @jax.jit
     def epoch(carry, epoch_key):
@@ -169,7 +236,7 @@ def train_head(embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
         def step(carry, inputs):
             params, state = carry
             batch, step_key = inputs
-            updates, state = optimizer.update(jax.grad(loss)(params, batch, step_key), state)
+            updates, state = optimizer.update(jax.grad(loss)(params, batch, step_key), state, params)
             return (optax.apply_updates(params, updates), state), None
 
         step_keys = jax.random.split(dropout_key, steps_per_epoch)
@@ -178,16 +245,18 @@ def train_head(embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
     carry = (params, optimizer.init(params))
     for epoch_key in jax.random.split(key, config.epochs):
         carry, _ = epoch(carry, epoch_key)
-    w1, b1, w2, b2 = (np.asarray(array, np.float32) for array in carry[0])
-    return Head(w1, b1, w2, b2)
+    mlp, table = carry[0]
+    w1, b1, w2, b2 = (np.asarray(array, np.float32) for array in mlp)
+    return Head(w1, b1, w2, b2, grams=None if table is None else np.asarray(table, np.float32))
 
 
-def fit_temperature(head: Head, embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray) -> float:
+def fit_temperature(head: Head, embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
+                    grams: Grams | None = None) -> float:
     """The temperature minimising the validation negative log-likelihood (a grid over 0.2-20, log spaced).
 
     A grid search suffices: the likelihood is smooth and one-dimensional in the temperature.
     """
-    logits = head.logits(embeddings, current)
+    logits = head.logits(embeddings, current, grams)
     grid = np.exp(np.linspace(np.log(0.2), np.log(20.0), 241))
     losses = [-np.mean(np.asarray(_log_likelihood(jnp.asarray(logits / t), jnp.asarray(current),
                                                   jnp.asarray(targets)))) for t in grid]
