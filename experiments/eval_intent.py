@@ -5,7 +5,7 @@
 
 Without ``--data`` it scores every method (the learned default ``embedding``, the ``keyword`` baseline, and the
 ``llm`` endpoint when ``MDIFF_LLM_BASE_URL`` and ``MDIFF_LLM_MODEL`` are set) on every held-out set
-(``heldout_v3.jsonl``, ``heldout_v2.jsonl``, ``intent_heldout.jsonl``, ``blind_v2.jsonl``), prints a Markdown table of accuracy and
+(``heldout_v5.jsonl``, ``heldout_v3.jsonl``, ``heldout_v2.jsonl``, ``intent_heldout.jsonl``, ``blind_v2.jsonl``), prints a Markdown table of accuracy and
 expected calibration error, and writes ``report.json`` (everything, errors included) and ``confusion.md`` (one 4x4
 confusion matrix per method and set) into ``--out``.
 
@@ -37,7 +37,8 @@ _LLM_BASE_URL = flags.DEFINE_string("llm_base_url", None, "LLM backend: chat-com
 _LLM_MODEL = flags.DEFINE_string("llm_model", None, "LLM backend: model name.")
 _LLM_API_KEY = flags.DEFINE_string("llm_api_key", None, "LLM backend: API key.")
 
-HELDOUT_SETS = {"heldout_v3": dataset.HELDOUT_V3_PATH, "heldout_v2": dataset.HELDOUT_V2_PATH,
+HELDOUT_SETS = {"heldout_v5": dataset.HELDOUT_V5_PATH, "heldout_v3": dataset.HELDOUT_V3_PATH,
+                "heldout_v2": dataset.HELDOUT_V2_PATH,
                 "heldout_v4": dataset.HELDOUT_PATH, "blind_v2": dataset.BLIND_V2_PATH}
 
 

@@ -29,8 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 # from the same data and seed on first use.
 MEASURED = {"heldout_v2": 150 / 168, "heldout_v4": 192 / 202, "blind_v2": 201 / 216}
 MARGIN = 0.012  # 2 of 168, 2 of 202, 2 of 216
-HELDOUT = {"heldout_v3": dataset.HELDOUT_V3_PATH, "heldout_v2": dataset.HELDOUT_V2_PATH,
-           "heldout_v4": dataset.HELDOUT_PATH, "blind_v2": dataset.BLIND_V2_PATH}
+HELDOUT = {"heldout_v5": dataset.HELDOUT_V5_PATH, "heldout_v3": dataset.HELDOUT_V3_PATH,
+           "heldout_v2": dataset.HELDOUT_V2_PATH, "heldout_v4": dataset.HELDOUT_PATH, "blind_v2": dataset.BLIND_V2_PATH}
 
 
 @pytest.fixture(scope="module")
@@ -212,15 +212,16 @@ def test_embedding_cache_survives_eviction(monkeypatch):
 
 def test_shipped_data_independence():
     categories = {"direct", "negation", "contrast", "hedging", "implicit", "correction", "non_english"}
-    for path in (dataset.HELDOUT_V3_PATH, dataset.HELDOUT_V2_PATH):
+    for path in (dataset.HELDOUT_V5_PATH, dataset.HELDOUT_V3_PATH, dataset.HELDOUT_V2_PATH):
         lines = dataset.load_labelled(path)
         assert len(lines) >= 150, path
         counts = {s: sum(e.strategy == s for e in lines) for s in DEFAULT_STRATEGIES}
         assert min(counts.values()) == max(counts.values()), (path, counts)  # balanced
         assert {e.category for e in lines} == categories, path
         assert all(bool(e.history) == (e.category == "correction") for e in lines), path
-    v3_languages = {e.language for e in dataset.load_labelled(dataset.HELDOUT_V3_PATH) if e.category == "non_english"}
-    assert v3_languages == {"de", "fr", "es", "zh"}
+    for path in (dataset.HELDOUT_V5_PATH, dataset.HELDOUT_V3_PATH):
+        lines = dataset.load_labelled(path)
+        assert {e.language for e in lines if e.category == "non_english"} == {"de", "fr", "es", "zh"}, path
     trained_on = set()
     for path in dataset.TRAINING_FILES:
         trained_on |= {e.text.lower() for e in dataset.load_labelled(path)}

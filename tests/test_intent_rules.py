@@ -122,7 +122,7 @@ def test_temperature_fit_recovers_the_generating_temperature():
     fixed_logits = logits
 
     class Fixed(head.Head):
-        def logits(self, embeddings, current):
+        def logits(self, embeddings, current, grams=None):
             return fixed_logits
 
     stand_in = Fixed(fixed.w1, fixed.b1, fixed.w2, fixed.b2)

@@ -27,17 +27,22 @@ BLIND_V2_PATH = DATA_DIR / "blind_v2.jsonl"
 # Written by hand before the first learned head was trained; scored once with it, then used for error analysis and
 # model selection of the present head (never trained on; see data/README.md).
 HELDOUT_V2_PATH = DATA_DIR / "heldout_v2.jsonl"
-# Written by hand before the present head's training data and model were chosen; never tuned on.
+# Written by hand before the n-gram head's data and model were chosen; scored once with its first recipe, then
+# used for error analysis of the present one (never trained on).
 HELDOUT_V3_PATH = DATA_DIR / "heldout_v3.jsonl"
+# Written by hand, unseen, before the present head's last data and settings; never tuned on.
+HELDOUT_V5_PATH = DATA_DIR / "heldout_v5.jsonl"
 # Chose hyper-parameters (with heldout_v2), then joined the final head's training data; see data/README.md.
 DEV_PATH = DATA_DIR / "intent_dev.jsonl"
-# Hand-written paraphrases by family (negation and contrast, situations, corrections, non-English): training only.
-PARAPHRASE_PATHS = tuple(DATA_DIR / f"paraphrase_{name}.jsonl"
-                         for name in ("en_negation_contrast", "en_situations", "en_corrections", "foreign"))
+# Hand-written paraphrases by family (negation and contrast, situations, corrections, non-English, prohibitions and
+# complaints, multi-turn drives, hedges and implicit situations): training only.
+PARAPHRASE_PATHS = tuple(DATA_DIR / f"paraphrase_{name}.jsonl" for name in (
+    "en_negation_contrast", "en_situations", "en_corrections", "foreign",
+    "en_prohibitions", "en_turns", "en_hedged_implicit", "foreign_2"))
 # What the default head trains on (the development file joined it once the settings were chosen), and what it
 # must never see: sentences of the held-out files are dropped from every training source.
 TRAINING_FILES = (TRAIN_PATH, *PARAPHRASE_PATHS, DEV_PATH)
-HELDOUT_FILES = (HELDOUT_V3_PATH, HELDOUT_V2_PATH, HELDOUT_PATH, BLIND_V2_PATH)
+HELDOUT_FILES = (HELDOUT_V5_PATH, HELDOUT_V3_PATH, HELDOUT_V2_PATH, HELDOUT_PATH, BLIND_V2_PATH)
 
 
 class DatasetError(ValueError):
