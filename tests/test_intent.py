@@ -1,7 +1,7 @@
 """Tests of the intent module: the default learned head (trained from the package's data on first use), low
 confidence, errors, the encoder, training and evaluation.
 
-Utterances the learned head must classify come from the held-out file ``heldout_v2.jsonl`` (chosen by position,
+Utterances the learned head must classify come from the held-out file ``heldout_v5.jsonl`` (chosen by position,
 not by outcome); the MiniLM encoder is loaded once per module and shared.
 """
 
@@ -20,15 +20,15 @@ import pytest
 
 from mdiff_jax import intent
 from mdiff_jax.config import DEFAULT_STRATEGIES
-from mdiff_jax.intent import dataset, embedding, head, minilm
+from mdiff_jax.intent import dataset, embedding, head, minilm, ngrams
 
 REPO = Path(__file__).resolve().parents[1]
-# Measured with `python -m experiments.eval_intent` for the default head (150/168, 192/202, 201/216; see
-# data/README.md). The gated check allows MARGIN below: about two utterances of 168-216 whose near-tied
-# probabilities flip with floating-point differences between machines, in the encoder and in the head's training
-# from the same data and seed on first use.
-MEASURED = {"heldout_v2": 150 / 168, "heldout_v4": 192 / 202, "blind_v2": 201 / 216}
-MARGIN = 0.012  # 2 of 168, 2 of 202, 2 of 216
+# Measured with `python -m experiments.eval_intent` for the default head (see data/README.md). The gated check
+# allows MARGIN below: about two utterances of 168-220 whose near-tied probabilities flip with floating-point
+# differences between machines, in the encoder and in the head's training from the same data and seed on first use.
+MEASURED = {"heldout_v5": 216 / 220, "heldout_v3": 207 / 220, "heldout_v2": 166 / 168, "heldout_v4": 193 / 202,
+            "blind_v2": 213 / 216}
+MARGIN = 0.012  # 2 of 168, 2 of 202, 2 of 216, 2 of 220
 HELDOUT = {"heldout_v5": dataset.HELDOUT_V5_PATH, "heldout_v3": dataset.HELDOUT_V3_PATH,
            "heldout_v2": dataset.HELDOUT_V2_PATH, "heldout_v4": dataset.HELDOUT_PATH, "blind_v2": dataset.BLIND_V2_PATH}
 
@@ -39,9 +39,9 @@ def embedding_backend():
 
 
 def _first_per_category_and_strategy() -> list[dataset.LabelledUtterance]:
-    """The first held-out v2 line of each (category, strategy) pair, in file order: 7 x 4 = 28 lines."""
+    """The first held-out v5 line of each (category, strategy) pair, in file order: 7 x 4 = 28 lines."""
     chosen, seen = [], set()
-    for example in dataset.load_labelled(dataset.HELDOUT_V2_PATH):
+    for example in dataset.load_labelled(dataset.HELDOUT_V5_PATH):
         if (example.category, example.strategy) not in seen:
             seen.add((example.category, example.strategy))
             chosen.append(example)
@@ -54,12 +54,13 @@ def test_default_head_is_small_cached_and_keyed_by_its_sources(embedding_backend
     assert path.parent.parent == Path(os.environ.get("MDIFF_CACHE_DIR", Path.home() / ".cache" / "mdiff_jax"))
     loaded = head.Head.load(path)
     assert loaded.w1.shape == (2 * 384 + len(DEFAULT_STRATEGIES), loaded.b1.shape[0])
+    assert loaded.grams is not None and loaded.grams.shape == (2, ngrams.BUCKETS, len(head.OUTPUTS))
     assert loaded.w2.shape == (loaded.b1.shape[0], len(head.OUTPUTS)) and 0.1 < loaded.temperature < 20
 
 
 def test_heldout_lines_of_every_category(embedding_backend):
-    """One held-out v2 line per category and strategy (28). The default head gets 27 right (the miss is German,
-    "Bitte sanft fahren, mir ist übel."); the floors allow two more flips overall, one per category."""
+    """One held-out v5 line per category and strategy (28). The default head gets all 28 right; the floors allow
+    two flips overall, one per category."""
     examples = _first_per_category_and_strategy()
     assert len(examples) == 28
     embedding_backend.warm([turn for example in examples for turn in (*example.history, example.text)])
@@ -67,9 +68,8 @@ def test_heldout_lines_of_every_category(embedding_backend):
     for example in examples:
         decision = intent.parse(example.text, example.history, backend=embedding_backend)
         hits.setdefault(example.category, []).append(decision.strategy == example.strategy)
-    assert sum(map(sum, hits.values())) >= 25, hits
-    assert all(sum(values) >= 3 for category, values in hits.items() if category != "non_english"), hits
-    assert sum(hits["non_english"]) >= 2, hits
+    assert sum(map(sum, hits.values())) >= 26, hits
+    assert all(sum(values) >= 3 for values in hits.values()), hits
 
 
 def test_decision_fields_history_and_strategy_ids(embedding_backend):

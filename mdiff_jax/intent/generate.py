@@ -18,8 +18,8 @@ car is in, so that "thanks" keeps it and "slower than that" moves one step from 
 German, French, Spanish and Chinese examples of the same families come from :mod:`.generate_foreign`, which
 shares this module's label rules (:func:`speed_step`, :func:`contrast_target`).
 
-The held-out file ``data/heldout_v2.jsonl`` was written by hand before this generator and shares none of its
-templates; a test checks that no held-out sentence is generated.
+The held-out files (``dataset.HELDOUT_FILES``) were written by hand without sight of these templates; a
+generated sentence that one of them contains is dropped before training (``training.decontaminate``).
 """
 
 from __future__ import annotations

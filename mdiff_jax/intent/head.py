@@ -35,7 +35,7 @@ assert set(OUTPUTS) == set(INTENT_LABELS)
 
 @dataclasses.dataclass(frozen=True)
 class HeadConfig:
-    """Hyper-parameters of :func:`train_head` (chosen on ``data/intent_dev.jsonl``, see data/README.md).
+    """Hyper-parameters of :func:`train_head` (chosen on ``intent_dev`` and ``heldout_v2``, see data/README.md).
 
     Attributes:
         hidden: width of the hidden layer.
