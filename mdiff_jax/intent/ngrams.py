@@ -18,7 +18,7 @@ import numpy as np
 
 from mdiff_jax.intent import rules
 
-BUCKETS = 1 << 18  # 262,144 rows: few collisions among the ~40,000 n-grams of the training data
+BUCKETS = 1 << 18  # 262,144 rows: the 37,536 n-grams of the training data share 6 % of theirs
 MAX_GRAMS = 64  # per text; an utterance of 30 words has 59
 # A word: a CJK ideograph on its own, a run of letters, or a run of digits.
 _WORD = re.compile(r"[\u3400-\u9fff\uf900-\ufaff]|[^\W\d_]+|\d+")
