@@ -11,7 +11,7 @@ import pytest
 import jax
 import jax.numpy as jnp
 
-from experiments import benchmark
+from experiments import benchmark, benchmark_pieces  # both programs' flags load in one process
 from mdiff_jax.flops import matmul_flops
 from mdiff_jax.timing import interleaved_median_ms
 from mdiff_jax.xla_options import planning_compiler_options, training_compiler_options
@@ -39,6 +39,13 @@ def test_plan_benchmark_reports_the_planner_it_times():
         assert result[key] > 0, key
     assert result["plan_all_over_plan"] == pytest.approx(result["plan_all_heads_ms"] / result["plan_ms"])
     assert result["compiler_options"] == (planning_compiler_options() or {})
+
+
+def test_pieces_benchmark_times_each_piece_of_a_plan():
+    results = benchmark_pieces.time_interleaved(benchmark_pieces.build(get_config()), rounds=2, repeats=1)
+    assert set(results) == {"encode", "precompute_condition", "denoise", "denoise_all_heads", "encode+11xdenoise",
+                            "planner.plan"}
+    assert all(0 < r["min_ms"] <= r["median_ms"] for r in results.values()), results
 
 
 @pytest.mark.parametrize("ynn_fusion", ["xla_default", "LIBRARY_FUSION_TYPE_DOT"])  # tiny.py sets the second

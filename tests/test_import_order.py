@@ -18,7 +18,10 @@ LAYERS = {
 
 def _imported_modules(tree: ast.AST):
     for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+        if isinstance(node, ast.ImportFrom) and node.module == "mdiff_jax" and node.level == 0:
+            # "from mdiff_jax import planner" imports the layer named after "import".
+            yield from ((node.lineno, f"mdiff_jax.{alias.name}") for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             yield node.lineno, node.module
         elif isinstance(node, ast.Import):
             yield from ((node.lineno, alias.name) for alias in node.names)
@@ -52,3 +55,5 @@ def test_the_check_sees_a_backward_import(tmp_path):
     """The walker finds imports inside functions too (lazy imports are where backward arrows hide)."""
     tree = ast.parse("def f():\n    from mdiff_jax.training.run_dir import load_model\n")
     assert list(_imported_modules(tree)) == [(2, "mdiff_jax.training.run_dir")]
+    tree = ast.parse("from mdiff_jax import planner, data\n")
+    assert list(_imported_modules(tree)) == [(1, "mdiff_jax.planner"), (1, "mdiff_jax.data")]

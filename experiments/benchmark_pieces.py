@@ -1,4 +1,5 @@
-r"""CPU latency of the model's pieces at batch 1: ``python -m mdiff_jax.model.benchmark [--rounds=10]``.
+r"""CPU latency of the model's pieces at batch 1: ``python -m experiments.benchmark_pieces [--rounds=10]
+[--calls_per_round=5]``.
 
 Times (ms, jit-compiled, ``block_until_ready``) the encoder, the per-plan condition, one denoiser call (traced
 strategy id), all heads on one trunk pass, 11 denoiser calls in a ``lax.scan`` after the encoder (the network part of
@@ -27,7 +28,8 @@ from mdiff_jax.timing import time_in_turn
 from mdiff_jax.xla_options import planning_compiler_options
 
 _ROUNDS = flags.DEFINE_integer("rounds", 10, "interleaved rounds")
-_REPEATS = flags.DEFINE_integer("repeats", 5, "timed calls per variant and round")
+# Not "repeats": experiments.benchmark defines that flag, and both load in one process (the tests).
+_CALLS = flags.DEFINE_integer("calls_per_round", 5, "timed calls per variant and round")
 _SOLVER_CALLS = 11  # DPM-Solver++ 2M, 10 steps + denoise-to-zero
 
 
@@ -92,7 +94,7 @@ def build(config):
 def main(argv):
     del argv
     config = get_base_config()
-    results = time_interleaved(build(config), _ROUNDS.value, _REPEATS.value)
+    results = time_interleaved(build(config), _ROUNDS.value, _CALLS.value)
     for name, r in results.items():
         print(f"{name:24s} min {r['min_ms']:8.3f} ms   median {r['median_ms']:8.3f} ms")
     print(json.dumps({"device": str(jax.devices()[0]), "results": results}))
