@@ -427,3 +427,18 @@ def test_grpo_two_processes_train_as_one_process_with_as_many_devices(tmp_path, 
     assert printed[0]["params_sha256"] == printed[1]["params_sha256"] == summary["params_sha256"]
     assert printed[1]["num_devices"] is None  # process 1 wrote no summary
     _compare_grpo_runs(tmp_path / "pair", grpo_four[0], grpo_heads)
+
+
+def test_closed_loop_says_once_when_a_batch_runs_on_one_device(caplog):
+    import jax  # pylint: disable=import-outside-toplevel
+
+    from mdiff_jax.eval import closed_loop_eval  # pylint: disable=import-outside-toplevel
+
+    two = jax.devices()[:1] * 2  # the check reads only the count; an uneven batch never builds the mesh
+    closed_loop_eval._warn_one_device.cache_clear()
+    with caplog.at_level("WARNING"):
+        assert closed_loop_eval.scenario_sharding(3, two) is None
+        assert closed_loop_eval.scenario_sharding(3, two) is None
+    warned = [r.getMessage() for r in caplog.records if "does not divide over 2 devices" in r.getMessage()]
+    assert len(warned) == 1 and "batch of 3 scenarios" in warned[0]
+    assert closed_loop_eval.scenario_sharding(4, jax.devices()[:1]) is None  # one device: nothing to say

@@ -11,6 +11,7 @@ independent, so every device rolls out its share. Used by ``experiments.evaluate
 from __future__ import annotations
 
 import functools
+import logging
 from pathlib import Path
 
 import jax
@@ -112,9 +113,18 @@ def scenario_sharding(batch: int, devices=None) -> NamedSharding | None:
     None where one device runs it whole: a single device, or a batch that does not divide evenly (padding it would
     change the shapes, and with them the planner's noise)."""
     devices = _local_devices(devices)
+    if len(devices) > 1 and batch % len(devices):
+        _warn_one_device(batch, len(devices))
     if len(devices) == 1 or batch % len(devices):
         return None
     return NamedSharding(_mesh(devices), PartitionSpec("data"))
+
+
+@functools.lru_cache(maxsize=None)
+def _warn_one_device(batch: int, num_devices: int) -> None:
+    """Says once per shape that a batch runs on one device (pre-training and GRPO refuse such a batch instead)."""
+    logging.warning("closed loop: a batch of %d scenarios does not divide over %d devices; it runs on one device "
+                    "(choose a batch size that is a multiple of %d to use them all)", batch, num_devices, num_devices)
 
 
 def evaluate_planner(planner, scenarios, *, data_config, strategy_id=0, reactive=False, num_steps=rollout.NUM_STEPS,
