@@ -35,7 +35,37 @@ HELDOUT = {"heldout_v5": dataset.HELDOUT_V5_PATH, "heldout_v3": dataset.HELDOUT_
 
 @pytest.fixture(scope="module")
 def embedding_backend():
+    """The default backend. Where the cache lacks the default head it is trained first, as on first use, but by
+    ``experiments.train_intent`` in a process of its own: this one compiles without XLA's optimisations
+    (conftest), under which the training runs 2.5x slower."""
+    if not embedding.default_head_path().is_file():
+        env = {key: value for key, value in os.environ.items() if key != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
+        subprocess.run([sys.executable, "-m", "experiments.train_intent"], cwd=REPO, check=True, timeout=900,
+                       env={**env, "PYTHONPATH": str(REPO)}, capture_output=True)
     return intent.get_backend("embedding")
+
+
+def test_the_default_head_is_trained_on_first_use_and_cached(tmp_path, monkeypatch):
+    built = []
+
+    def build_head():
+        built.append(True)
+        return _bias_head([0, 1, 0, 0, 0]), {}
+
+    from mdiff_jax.intent import training  # pylint: disable=import-outside-toplevel
+
+    monkeypatch.setenv("MDIFF_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(training, "build_head", build_head)
+    embedding.load_head.cache_clear()
+    try:
+        first = embedding.load_head()
+        assert built == [True] and embedding.default_head_path().is_file()
+        assert embedding.default_head_path().parent == tmp_path / "intent"
+        embedding.load_head.cache_clear()
+        again = embedding.load_head()  # read from the cache: no second build
+        assert built == [True] and np.array_equal(again.b2, first.b2)
+    finally:
+        embedding.load_head.cache_clear()
 
 
 def _first_per_category_and_strategy() -> list[dataset.LabelledUtterance]:

@@ -87,8 +87,11 @@ class Head:
         """
         if self.grams is not None and grams is None:
             raise ValueError("this head reads n-grams: pass ngrams.head_grams(texts)")
-        params = ((self.w1, self.b1, self.w2, self.b2), self.grams)
-        return np.asarray(_logits(params, features(embeddings, current), grams if self.grams is not None else None))
+        mlp = (self.w1, self.b1, self.w2, self.b2)
+        if self.grams is None:
+            return np.asarray(_logits((mlp, None), features(embeddings, current)))
+        table = self.grams.reshape(-1, len(OUTPUTS))
+        return np.asarray(_logits((mlp, table), features(embeddings, current), (table_rows(grams[0]), grams[1])))
 
     def strategy_probabilities(self, embeddings: np.ndarray, current: np.ndarray,
                                grams: Grams | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -136,12 +139,17 @@ def features(embeddings: np.ndarray, current: np.ndarray) -> jax.Array:
     return jnp.concatenate([jnp.asarray(embeddings, jnp.float32), one_hot], axis=1)
 
 
-def gram_logits(table: jax.Array, ids: jax.Array, mask: jax.Array) -> jax.Array:
-    """``[n, 5]``: the table rows of every n-gram (utterance table for row 0, last-clause table for row 1), summed
-    and divided by the square root of the n-gram count, so a long utterance does not shout a short one down."""
-    rows = jnp.stack([table[0][ids[:, 0]], table[1][ids[:, 1]]], axis=1)  # [n, 2, MAX_GRAMS, 5]
+def table_rows(ids: np.ndarray) -> np.ndarray:
+    """Rows of the flattened ``[2 * BUCKETS, 5]`` table for ``[n, 2, MAX_GRAMS]`` bucket ids (utterance table
+    first, then the last clause's)."""
+    return np.asarray(ids) + np.array([0, ngrams.BUCKETS])[None, :, None]
+
+
+def gram_logits(table: jax.Array, rows: jax.Array, mask: jax.Array) -> jax.Array:
+    """``[n, 5]``: the ``[R, 5]`` table's rows of every n-gram, summed and divided by the square root of the n-gram
+    count, so a long utterance does not shout a short one down."""
     count = jnp.sum(mask, axis=(1, 2))[:, None]
-    return jnp.einsum("npgk,npg->nk", rows, mask) / jnp.sqrt(jnp.maximum(count, 1.0))
+    return jnp.einsum("npgk,npg->nk", table[rows], mask) / jnp.sqrt(jnp.maximum(count, 1.0))
 
 
 def _logits(params, inputs: jax.Array, grams=None, dropout_key=None, rate: float = 0.0) -> jax.Array:
@@ -170,13 +178,26 @@ def _log_likelihood(logits, current, targets):
     return jnp.log(jnp.take_along_axis(final, targets[:, None], axis=1)[:, 0] + 1e-9)
 
 
-def _initial_params(key: jax.Array, dim: int, config: HeadConfig, with_grams: bool):
+def _initial_params(key: jax.Array, dim: int, config: HeadConfig, table_size: int | None):
     k1, k2 = jax.random.split(key)
     mlp = (jax.random.normal(k1, (dim, config.hidden)) * np.sqrt(2.0 / dim), jnp.zeros(config.hidden),
            jax.random.normal(k2, (config.hidden, len(OUTPUTS))) * np.sqrt(1.0 / config.hidden),
            jnp.zeros(len(OUTPUTS)))
     # The table starts at zero: an n-gram never seen in training adds nothing.
-    return mlp, (jnp.zeros((2, ngrams.BUCKETS, len(OUTPUTS))) if with_grams else None)
+    return mlp, (None if table_size is None else jnp.zeros((table_size, len(OUTPUTS))))
+
+
+def _compact_rows(grams: Grams) -> tuple[np.ndarray, np.ndarray]:
+    """The table rows that training touches, and the n-grams renumbered into them.
+
+    Rows no n-gram reaches get no gradient and stay zero under Adam and L2, so training only the touched rows (a
+    few per cent of the table) gives the same head at a fraction of the cost.
+    """
+    ids, mask = grams
+    rows = table_rows(ids)
+    used = np.unique(rows[mask > 0])
+    compact = np.where(mask > 0, np.searchsorted(used, rows), 0).astype(np.int32)
+    return used, compact
 
 
 def _optimizer(config: HeadConfig, total_steps: int, with_grams: bool) -> optax.GradientTransformation:
@@ -205,12 +226,15 @@ def train_head(embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
     """
     inputs = features(embeddings, current)
     current, targets = jnp.asarray(current), jnp.asarray(targets)
-    gram_ids, gram_mask = (jnp.asarray(a) for a in grams) if grams is not None else (None, None)
+    used_rows, gram_rows, gram_mask = None, None, None
+    if grams is not None:
+        used_rows, gram_rows = _compact_rows(grams)
+        gram_rows, gram_mask = jnp.asarray(gram_rows), jnp.asarray(grams[1])
     counts = np.bincount(np.asarray(targets), minlength=len(KNOWN_STRATEGIES))
     # Balanced weights: each target strategy contributes equally however many examples it has.
     class_weights = jnp.asarray(len(targets) / (len(counts) * np.maximum(counts, 1)), jnp.float32)[targets]
     init_key, key = jax.random.split(jax.random.PRNGKey(config.seed))
-    params = _initial_params(init_key, inputs.shape[1], config, grams is not None)
+    params = _initial_params(init_key, inputs.shape[1], config, None if grams is None else max(len(used_rows), 1))
     batch_size = min(config.batch_size, len(targets))  # a tiny set is one full batch
     steps_per_epoch = len(targets) // batch_size
     optimizer = _optimizer(config, steps_per_epoch * config.epochs, grams is not None)
@@ -220,7 +244,7 @@ def train_head(embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
         batch_grams = None
         if grams is not None:
             dropped = jax.random.bernoulli(gram_key, 1.0 - config.gram_dropout, gram_mask[batch].shape)
-            batch_grams = (gram_ids[batch], gram_mask[batch] * dropped)
+            batch_grams = (gram_rows[batch], gram_mask[batch] * dropped)
         logits = _logits(params, inputs[batch], batch_grams, hidden_key, config.dropout)
         nll = -jnp.mean(class_weights[batch] * _log_likelihood(logits, current[batch], targets[batch]))
         (w1, _, w2, _), table = params
@@ -247,7 +271,11 @@ def train_head(embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
         carry, _ = epoch(carry, epoch_key)
     mlp, table = carry[0]
     w1, b1, w2, b2 = (np.asarray(array, np.float32) for array in mlp)
-    return Head(w1, b1, w2, b2, grams=None if table is None else np.asarray(table, np.float32))
+    if table is None:
+        return Head(w1, b1, w2, b2)
+    full = np.zeros((2 * ngrams.BUCKETS, len(OUTPUTS)), np.float32)
+    full[used_rows] = np.asarray(table, np.float32)[: len(used_rows)]
+    return Head(w1, b1, w2, b2, grams=full.reshape(2, ngrams.BUCKETS, len(OUTPUTS)))
 
 
 def fit_temperature(head: Head, embeddings: np.ndarray, current: np.ndarray, targets: np.ndarray,
