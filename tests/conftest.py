@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -40,6 +43,28 @@ def small_data_config():
     c.lane_num, c.lane_len, c.route_num, c.route_len = 5, 4, 3, 4
     c.future_len, c.predicted_neighbor_num = 8, 2
     return c
+
+
+def ensure_default_intent_head() -> None:
+    """Trains the default intent head where the cache lacks it, as its first use would, but with
+    ``experiments.train_intent`` in a process of its own: this one compiles without XLA's optimisations (above),
+    under which the head trains 2.5x slower. A lock makes the second test worker wait for the first's build."""
+    from mdiff_jax.intent import embedding  # pylint: disable=import-outside-toplevel
+
+    path = embedding.default_head_path()
+    if path.is_file():
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w", encoding="utf-8") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():
+            return
+        partial = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+        env = {key: value for key, value in os.environ.items() if key != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
+        repo = Path(__file__).resolve().parents[1]
+        subprocess.run([sys.executable, "-m", "experiments.train_intent", f"--output={partial}"], cwd=repo,
+                       env={**env, "PYTHONPATH": str(repo)}, check=True, timeout=900, capture_output=True)
+        os.replace(partial, path)
 
 
 def random_scene(rng: np.random.Generator, cfg) -> dict[str, np.ndarray]:

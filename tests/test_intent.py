@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import ensure_default_intent_head
 from mdiff_jax import intent
 from mdiff_jax.config import DEFAULT_STRATEGIES
 from mdiff_jax.intent import dataset, embedding, head, minilm, ngrams
@@ -35,13 +36,7 @@ HELDOUT = {"heldout_v5": dataset.HELDOUT_V5_PATH, "heldout_v3": dataset.HELDOUT_
 
 @pytest.fixture(scope="module")
 def embedding_backend():
-    """The default backend. Where the cache lacks the default head it is trained first, as on first use, but by
-    ``experiments.train_intent`` in a process of its own: this one compiles without XLA's optimisations
-    (conftest), under which the training runs 2.5x slower."""
-    if not embedding.default_head_path().is_file():
-        env = {key: value for key, value in os.environ.items() if key != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
-        subprocess.run([sys.executable, "-m", "experiments.train_intent"], cwd=REPO, check=True, timeout=900,
-                       env={**env, "PYTHONPATH": str(REPO)}, capture_output=True)
+    ensure_default_intent_head()
     return intent.get_backend("embedding")
 
 

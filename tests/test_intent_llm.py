@@ -15,6 +15,7 @@ from collections.abc import Iterator
 
 import pytest
 
+from conftest import ensure_default_intent_head
 from mdiff_jax import intent
 from mdiff_jax.intent import llm
 from mdiff_jax.intent.decision import Decision
@@ -214,6 +215,7 @@ def test_environment_configuration(server, monkeypatch):
 
 
 def test_unconfigured_llm_falls_back_to_embedding_backend(monkeypatch, caplog):
+    ensure_default_intent_head()
     for variable in (llm.ENV_BASE_URL, llm.ENV_MODEL, llm.ENV_API_KEY):
         monkeypatch.delenv(variable, raising=False)
     with caplog.at_level(logging.WARNING):
