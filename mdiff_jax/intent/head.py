@@ -87,11 +87,12 @@ class Head:
         """
         if self.grams is not None and grams is None:
             raise ValueError("this head reads n-grams: pass ngrams.head_grams(texts)")
-        mlp = (self.w1, self.b1, self.w2, self.b2)
+        mlp_logits = np.asarray(_logits(((self.w1, self.b1, self.w2, self.b2), None), features(embeddings, current)))
         if self.grams is None:
-            return np.asarray(_logits((mlp, None), features(embeddings, current)))
-        table = self.grams.reshape(-1, len(OUTPUTS))
-        return np.asarray(_logits((mlp, table), features(embeddings, current), (table_rows(grams[0]), grams[1])))
+            return mlp_logits
+        # Gather the few rows here: handing the whole 10 MB table to JAX would copy it on every turn.
+        rows = self.grams.reshape(-1, len(OUTPUTS))[table_rows(grams[0])]
+        return mlp_logits + np.asarray(pooled_gram_logits(rows, grams[1]))
 
     def strategy_probabilities(self, embeddings: np.ndarray, current: np.ndarray,
                                grams: Grams | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -145,11 +146,11 @@ def table_rows(ids: np.ndarray) -> np.ndarray:
     return np.asarray(ids) + np.array([0, ngrams.BUCKETS])[None, :, None]
 
 
-def gram_logits(table: jax.Array, rows: jax.Array, mask: jax.Array) -> jax.Array:
-    """``[n, 5]``: the ``[R, 5]`` table's rows of every n-gram, summed and divided by the square root of the n-gram
-    count, so a long utterance does not shout a short one down."""
+def pooled_gram_logits(rows: jax.Array, mask: jax.Array) -> jax.Array:
+    """``[n, 5]``: the ``[n, 2, MAX_GRAMS, 5]`` table rows of every n-gram, summed and divided by the square root of
+    the n-gram count, so a long utterance does not shout a short one down."""
     count = jnp.sum(mask, axis=(1, 2))[:, None]
-    return jnp.einsum("npgk,npg->nk", table[rows], mask) / jnp.sqrt(jnp.maximum(count, 1.0))
+    return jnp.einsum("npgk,npg->nk", rows, mask) / jnp.sqrt(jnp.maximum(count, 1.0))
 
 
 def _logits(params, inputs: jax.Array, grams=None, dropout_key=None, rate: float = 0.0) -> jax.Array:
@@ -160,7 +161,7 @@ def _logits(params, inputs: jax.Array, grams=None, dropout_key=None, rate: float
         hidden = jnp.where(keep, hidden / (1.0 - rate), 0.0)
     logits = hidden @ w2 + b2
     if table is not None and grams is not None:
-        logits = logits + gram_logits(table, jnp.asarray(grams[0]), jnp.asarray(grams[1]))
+        logits = logits + pooled_gram_logits(table[jnp.asarray(grams[0])], jnp.asarray(grams[1]))
     return logits
 
 
