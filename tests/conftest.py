@@ -46,9 +46,9 @@ def small_data_config():
 
 
 def ensure_default_intent_head() -> None:
-    """Trains the default intent head where the cache lacks it, as its first use would, but with
-    ``experiments.train_intent`` in a process of its own: this one compiles without XLA's optimisations (above),
-    under which the head trains 2.5x slower. A lock makes the second test worker wait for the first's build."""
+    """Trains the default intent head where the cache lacks it, as its first use would
+    (``embedding.build_default_head``), but in a process of its own: this one compiles without XLA's optimisations
+    (above), under which the head trains 2.5x slower. A lock makes the second test worker wait for the first's build."""
     from mdiff_jax.intent import embedding  # pylint: disable=import-outside-toplevel
 
     path = embedding.default_head_path()
@@ -59,12 +59,11 @@ def ensure_default_intent_head() -> None:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.is_file():
             return
-        partial = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
         env = {key: value for key, value in os.environ.items() if key != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
         repo = Path(__file__).resolve().parents[1]
-        subprocess.run([sys.executable, "-m", "experiments.train_intent", f"--output={partial}"], cwd=repo,
-                       env={**env, "PYTHONPATH": str(repo)}, check=True, timeout=900, capture_output=True)
-        os.replace(partial, path)
+        build = "from mdiff_jax.intent.embedding import build_default_head; build_default_head()"  # writes atomically
+        subprocess.run([sys.executable, "-c", build], cwd=repo, env={**env, "PYTHONPATH": str(repo)}, check=True,
+                       timeout=900, capture_output=True)
 
 
 def random_scene(rng: np.random.Generator, cfg) -> dict[str, np.ndarray]:
